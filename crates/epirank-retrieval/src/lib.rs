@@ -1,0 +1,1 @@
+//! Retrieval metrics for epirank (in progress).
