@@ -1,0 +1,1 @@
+//! Models on libtorch (in progress).
