@@ -1,0 +1,328 @@
+//! The Reranking Transformer (RRT, Tan et al., ICCV 2021; paper Sec. 3.1),
+//! `MatchERT` of the official RRT code, exposing the last layer's **raw**
+//! cross-attention logits that the Epipolar Loss (Sec. 3.3) trains.
+//!
+//! Tokens: `[CLS, q₁…q_{s²}, SEP, r₁…r_{s²}]` (query image = image 1 = "src",
+//! reference image = image 2 = "tgt"). Each local token gets a segment
+//! embedding (CLS = 0, SEP = 1, query = 2, reference = 3) and DETR's 2-D
+//! sine position encoding (64 features per axis, normalised, scale 2.0,
+//! temperature 10⁴), added once at the input. Six post-norm encoder layers
+//! (d = 128, 4 heads, FF 1024, ReLU, dropout 0), then `Linear(128 → 1)` on
+//! the CLS output gives the match logit.
+//!
+//! Parameter names follow the official RRT state_dict under `matcher.`:
+//! `seg_encoder.weight`, `encoder.layers.{i}.self_attn.{in_proj_weight,
+//! in_proj_bias, out_proj.weight, out_proj.bias}`, `….linear1/2.*`,
+//! `….norm1/2.*`, `classifier.*`.
+//!
+//! Raw cross-attention logits of the last layer, from its input
+//! `y_{L−1}`: `A12 = Q₁ K₂ᵀ / √d_h` (image-1 tokens attending to image-2
+//! tokens) and `A21 = Q₂ K₁ᵀ / √d_h`, per head, before the softmax. The
+//! default reduction over heads is the mean ([`HeadReduction::Mean`]).
+//!
+//! Run it: `epirank model rrt-forward --weights W.safetensors --input X.safetensors --out Y.safetensors`.
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+/// Hyper-parameters of the RRT (paper Sec. 3.1; RRT's `MatchERT`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RrtConfig {
+    /// Token width `d`.
+    pub d_model: i64,
+    /// Attention heads.
+    pub heads: i64,
+    /// Encoder layers.
+    pub layers: usize,
+    /// Feed-forward width.
+    pub ff: i64,
+}
+
+impl Default for RrtConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+impl RrtConfig {
+    /// The paper's configuration: d = 128, 4 heads, 6 layers, FF 1024.
+    pub const fn paper() -> Self {
+        Self {
+            d_model: 128,
+            heads: 4,
+            layers: 6,
+            ff: 1024,
+        }
+    }
+}
+
+/// Segment ids of the token table (RRT's `seg_encoder`).
+const SEG_CLS: i64 = 0;
+const SEG_SEP: i64 = 1;
+const SEG_QUERY: i64 = 2;
+const SEG_REFERENCE: i64 = 3;
+const N_SEGMENTS: i64 = 4;
+/// DETR sine position encoding: temperature and scale (RRT uses scale 2.0).
+const POS_TEMPERATURE: f64 = 10_000.0;
+const POS_SCALE: f64 = 2.0;
+const POS_EPS: f64 = 1e-6;
+/// Layer-norm epsilon (PyTorch's default, as in DETR).
+const LN_EPS: f64 = 1e-5;
+
+/// How the per-head raw attention logits are reduced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HeadReduction {
+    /// Mean over heads: `[B, s², s²]` (what the Epipolar Loss consumes).
+    #[default]
+    Mean,
+    /// Keep every head: `[B, heads, s², s²]`.
+    PerHead,
+}
+
+/// Output of [`Rrt::forward`].
+#[derive(Debug)]
+pub struct RrtOutput {
+    /// Match logits `[B]`.
+    pub logits: Tensor,
+    /// Raw last-layer logits image 1 → image 2, `[B, s², s²]` (or per head).
+    pub a12: Option<Tensor>,
+    /// Raw last-layer logits image 2 → image 1.
+    pub a21: Option<Tensor>,
+}
+
+/// Xavier-uniform initialisation of a `[fan_out, fan_in]` weight (DETR's
+/// `_reset_parameters` applies it to every parameter with ≥ 2 dims).
+fn xavier(fan_out: i64, fan_in: i64) -> nn::Init {
+    let b = (6.0 / (fan_in + fan_out) as f64).sqrt();
+    nn::Init::Uniform { lo: -b, up: b }
+}
+
+fn linear(vs: nn::Path, i: i64, o: i64) -> nn::Linear {
+    let bound = 1.0 / (i as f64).sqrt(); // PyTorch's default bias init
+    nn::linear(
+        vs,
+        i,
+        o,
+        nn::LinearConfig {
+            ws_init: xavier(o, i),
+            bs_init: Some(nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            }),
+            bias: true,
+        },
+    )
+}
+
+/// `nn.MultiheadAttention` with packed input projections.
+#[derive(Debug)]
+struct SelfAttention {
+    in_proj_weight: Tensor,
+    in_proj_bias: Tensor,
+    out_proj: nn::Linear,
+    heads: i64,
+}
+
+impl SelfAttention {
+    fn new(vs: nn::Path, d: i64, heads: i64) -> Self {
+        Self {
+            in_proj_weight: vs.var("in_proj_weight", &[3 * d, d], xavier(3 * d, d)),
+            in_proj_bias: vs.var("in_proj_bias", &[3 * d], nn::Init::Const(0.0)),
+            out_proj: nn::linear(
+                &vs / "out_proj",
+                d,
+                d,
+                nn::LinearConfig {
+                    ws_init: xavier(d, d),
+                    bs_init: Some(nn::Init::Const(0.0)),
+                    bias: true,
+                },
+            ),
+            heads,
+        }
+    }
+
+    /// x: [B, L, d] → (out [B, L, d], raw logits [B, H, L, L]).
+    fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
+        let (b, l, d) = x.size3().expect("tokens are [B, L, d]");
+        let dh = d / self.heads;
+        let qkv = x.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
+        let split = |t: Tensor| t.view([b, l, self.heads, dh]).permute([0, 2, 1, 3]);
+        let mut parts = qkv.chunk(3, -1).into_iter();
+        let q = split(parts.next().expect("q"));
+        let k = split(parts.next().expect("k"));
+        let v = split(parts.next().expect("v"));
+        let scores = q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt();
+        let out = scores
+            .softmax(-1, Kind::Float)
+            .matmul(&v)
+            .permute([0, 2, 1, 3])
+            .contiguous()
+            .view([b, l, d]);
+        (self.out_proj.forward(&out), scores)
+    }
+}
+
+/// DETR's post-norm `TransformerEncoderLayer` (ReLU, dropout 0).
+#[derive(Debug)]
+struct EncoderLayer {
+    self_attn: SelfAttention,
+    linear1: nn::Linear,
+    linear2: nn::Linear,
+    norm1: nn::LayerNorm,
+    norm2: nn::LayerNorm,
+}
+
+impl EncoderLayer {
+    fn new(vs: nn::Path, cfg: &RrtConfig) -> Self {
+        let ln = nn::LayerNormConfig {
+            eps: LN_EPS,
+            ..Default::default()
+        };
+        Self {
+            self_attn: SelfAttention::new(&vs / "self_attn", cfg.d_model, cfg.heads),
+            linear1: linear(&vs / "linear1", cfg.d_model, cfg.ff),
+            linear2: linear(&vs / "linear2", cfg.ff, cfg.d_model),
+            norm1: nn::layer_norm(&vs / "norm1", vec![cfg.d_model], ln),
+            norm2: nn::layer_norm(&vs / "norm2", vec![cfg.d_model], ln),
+        }
+    }
+
+    /// x: [B, L, d] → (y [B, L, d], raw attention logits [B, H, L, L]).
+    fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
+        let (a, scores) = self.self_attn.forward(x);
+        let x = self.norm1.forward(&(x + a));
+        let f = self.linear2.forward(&self.linear1.forward(&x).relu());
+        (self.norm2.forward(&(x + f)), scores)
+    }
+}
+
+/// DETR's sine position encoding of an `h × w` grid: `[d, h·w]`
+/// (`d/2` features for y, then `d/2` for x, each interleaved sin/cos).
+pub fn sine_position_encoding(d: i64, h: i64, w: i64, device: tch::Device) -> Tensor {
+    let npf = d / 2;
+    let opts = (Kind::Float, device);
+    let y = Tensor::arange_start(1, h + 1, opts)
+        .view([h, 1])
+        .expand([h, w], false);
+    let x = Tensor::arange_start(1, w + 1, opts)
+        .view([1, w])
+        .expand([h, w], false);
+    let y = &y / (h as f64 + POS_EPS) * POS_SCALE;
+    let x = &x / (w as f64 + POS_EPS) * POS_SCALE;
+    let i = Tensor::arange(npf, opts);
+    let dim_t = Tensor::from(POS_TEMPERATURE)
+        .to_device(device)
+        .pow(&((i.floor_divide_scalar(2)) * 2.0 / npf as f64));
+    let enc = |p: &Tensor| {
+        let p = p.unsqueeze(-1) / &dim_t; // [h, w, npf]
+        let sin = p.slice(2, 0, npf, 2).sin();
+        let cos = p.slice(2, 1, npf, 2).cos();
+        Tensor::stack(&[sin, cos], 3).flatten(2, 3) // [h, w, npf]
+    };
+    Tensor::cat(&[enc(&y), enc(&x)], 2)
+        .permute([2, 0, 1])
+        .reshape([d, h * w])
+}
+
+/// Frequencies of the Epipolar Positional Encoding: integer harmonics of
+/// `2θ`, so the encoding is π-periodic like the plane angle itself.
+pub fn epipolar_encoding(angles: &Tensor, d: i64) -> Tensor {
+    let half = d / 2;
+    let device = angles.device();
+    let m = Tensor::arange_start(1, half + 1, (Kind::Float, device));
+    let phase = angles.to_kind(Kind::Float).unsqueeze(-1) * 2.0 * m; // [B, N, half]
+    Tensor::cat(&[phase.sin(), phase.cos()], -1) // [B, N, d]
+}
+
+/// The Reranking Transformer (module docs).
+#[derive(Debug)]
+pub struct Rrt {
+    seg_encoder: Tensor,
+    layers: Vec<EncoderLayer>,
+    classifier: nn::Linear,
+    cfg: RrtConfig,
+}
+
+impl Rrt {
+    /// Builds the RRT under `vs` (pass `root / "matcher"` for RRT's names).
+    pub fn new(vs: nn::Path, cfg: RrtConfig) -> Self {
+        let enc = &vs / "encoder" / "layers";
+        Self {
+            seg_encoder: (&vs / "seg_encoder").var(
+                "weight",
+                &[N_SEGMENTS, cfg.d_model],
+                xavier(N_SEGMENTS, cfg.d_model),
+            ),
+            layers: (0..cfg.layers)
+                .map(|i| EncoderLayer::new(&enc / i as i64, &cfg))
+                .collect(),
+            classifier: linear(&vs / "classifier", cfg.d_model, 1),
+            cfg,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> RrtConfig {
+        self.cfg
+    }
+
+    /// Scores pairs.
+    ///
+    /// `src_local`, `tgt_local`: `[B, d, s, s]` (query and reference local
+    /// tokens); `epe`: optional epipolar-plane angles `([B, s²], [B, s²])`
+    /// radians, encoded and added to the local tokens (Sec. 3.4);
+    /// `attention`: whether and how to return the raw last-layer logits.
+    /// → logits `[B]`, `a12`/`a21` `[B, s², s²]` (or `[B, H, s², s²]`).
+    pub fn forward(
+        &self,
+        src_local: &Tensor,
+        tgt_local: &Tensor,
+        epe: Option<(&Tensor, &Tensor)>,
+        attention: Option<HeadReduction>,
+    ) -> RrtOutput {
+        let (b, d, h, w) = src_local.size4().expect("src_local is [B, d, s, s]");
+        let n = h * w;
+        let device = src_local.device();
+        let pos = sine_position_encoding(d, h, w, device).transpose(0, 1); // [n, d]
+        let seg = |id: i64| self.seg_encoder.get(id).view([1, 1, d]);
+        let tokens = |t: &Tensor, id: i64, angles: Option<&Tensor>| {
+            let mut x = t.flatten(2, 3).transpose(1, 2) + &pos + seg(id); // [B, n, d]
+            if let Some(a) = angles {
+                x = x + epipolar_encoding(a, d);
+            }
+            x
+        };
+        let src = tokens(src_local, SEG_QUERY, epe.map(|e| e.0));
+        let tgt = tokens(tgt_local, SEG_REFERENCE, epe.map(|e| e.1));
+        let cls = seg(SEG_CLS).expand([b, 1, d], false);
+        let sep = seg(SEG_SEP).expand([b, 1, d], false);
+        let mut x = Tensor::cat(&[cls, src, sep, tgt], 1);
+        let mut last_scores = None;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (y, scores) = layer.forward(&x);
+            if i + 1 == self.layers.len() {
+                last_scores = Some(scores);
+            }
+            x = y;
+        }
+        let logits = self.classifier.forward(&x.select(1, 0)).view([b]);
+        let (a12, a21) = match (attention, last_scores) {
+            (Some(red), Some(s)) => {
+                let q1 = 1;
+                let q2 = n + 2;
+                let a12 = s.narrow(2, q1, n).narrow(3, q2, n);
+                let a21 = s.narrow(2, q2, n).narrow(3, q1, n);
+                match red {
+                    HeadReduction::Mean => (
+                        Some(a12.mean_dim(1, false, Kind::Float)),
+                        Some(a21.mean_dim(1, false, Kind::Float)),
+                    ),
+                    HeadReduction::PerHead => (Some(a12), Some(a21)),
+                }
+            }
+            _ => (None, None),
+        };
+        RrtOutput { logits, a12, a21 }
+    }
+}
