@@ -6,5 +6,6 @@
 //! The same code runs on CPU and CUDA.
 
 pub mod backbone;
+pub mod loss;
 pub mod rrt;
 pub mod weights;
