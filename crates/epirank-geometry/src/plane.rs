@@ -96,7 +96,9 @@ impl PlaneAngleFrame {
     /// the homogeneous pixel `x` with the unit-norm `F` or `e₂`, so
     /// `|l| ≪ |x|` means `x` is the epipole and lies on every plane.
     fn plane_normal(&self, l: &Vector3<f64>, x: &Vector3<f64>) -> Option<Vector3<f64>> {
-        if !(l.norm() > AT_EPIPOLE * x.norm()) {
+        // Written so that a NaN norm also counts as "at the epipole".
+        let off_epipole = l.norm() > AT_EPIPOLE * x.norm();
+        if !off_epipole {
             return None;
         }
         let n = self.k2t * l;

@@ -7,5 +7,6 @@
 
 pub mod backbone;
 pub mod loss;
+pub mod model;
 pub mod rrt;
 pub mod weights;

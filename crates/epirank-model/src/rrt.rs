@@ -289,7 +289,7 @@ impl Rrt {
         let tokens = |t: &Tensor, id: i64, angles: Option<&Tensor>| {
             let mut x = t.flatten(2, 3).transpose(1, 2) + &pos + seg(id); // [B, n, d]
             if let Some(a) = angles {
-                x = x + epipolar_encoding(a, d);
+                x += epipolar_encoding(a, d);
             }
             x
         };

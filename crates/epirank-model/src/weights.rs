@@ -192,6 +192,10 @@ pub fn write_named_atomic(named: &[(String, Tensor)], path: &Path) -> Result<(),
         std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
     }
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    Tensor::write_safetensors(named, &tmp).map_err(|e| err(e.to_string()))?;
+    let named: Vec<(&str, Tensor)> = named
+        .iter()
+        .map(|(k, v)| (k.as_str(), v.contiguous()))
+        .collect();
+    Tensor::write_safetensors(&named, &tmp).map_err(|e| err(e.to_string()))?;
     std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
 }

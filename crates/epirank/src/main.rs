@@ -4,12 +4,17 @@
 //! function; see `epirank --help`.
 
 mod cmd;
+mod device;
 mod output;
 
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "epirank", version, about = "Geometry-aware object-instance retrieval (Light Touch, CVPR 2023)")]
+#[command(
+    name = "epirank",
+    version,
+    about = "Geometry-aware object-instance retrieval (Light Touch, CVPR 2023)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -19,12 +24,24 @@ struct Cli {
 enum Command {
     /// Epipolar geometry of a camera pair: fundamental matrix, epipolar guides.
     Geometry(cmd::geometry::GeometryArgs),
+    /// Build manifests: CO3D-Retrieve from CO3Dv2, Stanford Online Products, image folders.
+    Dataset(cmd::dataset::DatasetArgs),
+    /// Evaluate a descriptor store or a ranking file: R@1/10/50 and mAP.
+    Eval(cmd::eval::EvalArgs),
+    /// Model inspection: run the RRT on given tokens (parity checks).
+    Model(cmd::model::ModelArgs),
+    /// Synthetic multi-view object benchmark in the CO3Dv2 layout: generate, check, contact sheet.
+    Synth(cmd::synth::SynthArgs),
 }
 
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Geometry(args) => cmd::geometry::run(args),
+        Command::Dataset(args) => cmd::dataset::run(args),
+        Command::Eval(args) => cmd::eval::run(args),
+        Command::Model(args) => cmd::model::run(args),
+        Command::Synth(args) => cmd::synth::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

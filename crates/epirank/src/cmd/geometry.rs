@@ -12,7 +12,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use epirank_geometry::{camera_pair_from_json, epipolar_guides, fundamental, json::matrix3_to_json, EpipolarGuides, GuideRule};
+use epirank_geometry::{
+    camera_pair_from_json, epipolar_guides, fundamental, json::matrix3_to_json, EpipolarGuides,
+    GuideRule,
+};
 use image::{Rgb, RgbImage};
 use serde_json::json;
 
@@ -62,9 +65,12 @@ enum Rule {
 }
 
 fn load_pair(path: &Path) -> Result<(epirank_geometry::Camera, epirank_geometry::Camera)> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: malformed JSON", path.display()))?;
-    camera_pair_from_json(&value).with_context(|| format!("{}: invalid camera pair", path.display()))
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let value: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: malformed JSON", path.display()))?;
+    camera_pair_from_json(&value)
+        .with_context(|| format!("{}: invalid camera pair", path.display()))
 }
 
 pub fn run(args: GeometryArgs) -> Result<()> {
@@ -75,7 +81,14 @@ pub fn run(args: GeometryArgs) -> Result<()> {
             emit(&format!("{}\n", json!({ "f": matrix3_to_json(&f) })));
             Ok(())
         }
-        GeometryCommand::Guide { cameras, grid, rule, margin, out, json } => {
+        GeometryCommand::Guide {
+            cameras,
+            grid,
+            rule,
+            margin,
+            out,
+            json,
+        } => {
             let (c1, c2) = load_pair(&cameras)?;
             let f = fundamental(&c1, &c2).with_context(|| format!("{}", cameras.display()))?;
             let rule = match rule {
@@ -118,9 +131,17 @@ fn guides_json(g: &EpipolarGuides, rule: GuideRule) -> serde_json::Value {
 fn guides_text(g: &EpipolarGuides) -> String {
     let (s, n) = (g.s, g.cells());
     let mut out = String::new();
-    for (name, guide) in [("G12 (image 1 → image 2)", &g.g12), ("G21 (image 2 → image 1)", &g.g21)] {
+    for (name, guide) in [
+        ("G12 (image 1 → image 2)", &g.g12),
+        ("G21 (image 2 → image 1)", &g.g21),
+    ] {
         let ones = guide.iter().filter(|&&v| v == 1).count();
-        out += &format!("{name}: {}×{}, {:.1}% ones\n", n, n, 100.0 * ones as f64 / guide.len() as f64);
+        out += &format!(
+            "{name}: {}×{}, {:.1}% ones\n",
+            n,
+            n,
+            100.0 * ones as f64 / guide.len() as f64
+        );
         if s > 8 {
             continue; // too wide for a terminal; use --out or --json
         }
@@ -130,7 +151,11 @@ fn guides_text(g: &EpipolarGuides) -> String {
                 for pc in 0..s {
                     let src = pr * s + pc;
                     for xc in 0..s {
-                        line.push(if guide[src * n + yr * s + xc] == 1 { '#' } else { '.' });
+                        line.push(if guide[src * n + yr * s + xc] == 1 {
+                            '#'
+                        } else {
+                            '.'
+                        });
                     }
                     line.push(' ');
                 }
@@ -165,7 +190,11 @@ pub fn render_guides_png(g: &EpipolarGuides) -> Result<Vec<u8>> {
             for dst in 0..n {
                 let (yr, xc) = ((dst / g.s) as u32, (dst % g.s) as u32);
                 let on = guide[src * n + dst] == 1;
-                let color = if on { Rgb([250, 210, 40]) } else { Rgb([30, 40, 90]) };
+                let color = if on {
+                    Rgb([250, 210, 40])
+                } else {
+                    Rgb([30, 40, 90])
+                };
                 let x0 = x_off + PATCH_GAP + pc * (s * cell + PATCH_GAP) + xc * cell;
                 let y0 = PATCH_GAP + pr * (s * cell + PATCH_GAP) + yr * cell;
                 for y in y0..y0 + cell {
@@ -177,7 +206,10 @@ pub fn render_guides_png(g: &EpipolarGuides) -> Result<Vec<u8>> {
         }
     }
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .context("encoding PNG")?;
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .context("encoding PNG")?;
     Ok(bytes)
 }

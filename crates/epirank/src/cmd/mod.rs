@@ -1,3 +1,7 @@
 //! One module per subcommand.
 
+pub mod dataset;
+pub mod eval;
 pub mod geometry;
+pub mod model;
+pub mod synth;

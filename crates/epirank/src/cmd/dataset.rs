@@ -1,0 +1,169 @@
+//! `epirank dataset …`: build manifests from CO3Dv2 (CO3D-Retrieve),
+//! Stanford Online Products, or a folder of images.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use epirank_data::co3d_retrieve::{build_co3d_retrieve, Co3dRetrieveOptions};
+use epirank_data::manifest::{count, dataset_info_json, to_jsonl, DATASET_INFO};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::output::{emit, write_atomic};
+
+#[derive(Args)]
+pub struct DatasetArgs {
+    #[command(subcommand)]
+    command: DatasetCommand,
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// CO3D-Retrieve (paper Sec. 4): 5 frames ≈72° apart per CO3Dv2 video, train/test halves.
+    Co3dRetrieve {
+        /// CO3Dv2-layout root (real CO3Dv2 or `epirank synth` output).
+        #[arg(long)]
+        co3d_root: PathBuf,
+        /// Output directory for train.jsonl, test.jsonl, dataset.json, summary.json.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the instance split.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Only these categories (comma-separated).
+        #[arg(long, value_delimiter = ',')]
+        categories: Vec<String>,
+    },
+    /// Stanford Online Products: Ebay_train.txt / Ebay_test.txt → manifests.
+    Sop {
+        /// SOP root holding Ebay_train.txt, Ebay_test.txt and the images.
+        #[arg(long)]
+        root: PathBuf,
+        /// Output directory (default: <root>/epirank).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Do not check that every listed image exists.
+        #[arg(long)]
+        no_check_files: bool,
+    },
+    /// Your own images: <root>/<instance>/<image> or a CSV (path,instance[,category][,split]).
+    Folder {
+        /// Dataset root; manifest paths are relative to it.
+        #[arg(long)]
+        root: PathBuf,
+        /// CSV listing the images instead of the folder layout.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+        /// Cameras JSON: {"<path>": {"k", "r", "t", "width", "height"}, …}.
+        #[arg(long)]
+        cameras: Option<PathBuf>,
+        /// Split name for records without one.
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Output manifest (default: <root>/manifest.jsonl).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn print_counts(name: &str, c: &epirank_data::manifest::SplitCounts) {
+    emit(&format!(
+        "  {name:<5}: {:>7} images of {:>6} instances in {} categories\n",
+        c.images, c.instances, c.categories
+    ));
+}
+
+pub fn run(args: DatasetArgs) -> Result<()> {
+    match args.command {
+        DatasetCommand::Co3dRetrieve {
+            co3d_root,
+            out,
+            seed,
+            categories,
+        } => {
+            let bar = ProgressBar::new(0).with_style(
+                ProgressStyle::with_template(
+                    "{prefix} [{bar:30}] {pos}/{len} categories {elapsed}",
+                )
+                .expect("valid template"),
+            );
+            bar.set_prefix("co3d-retrieve");
+            let options = Co3dRetrieveOptions { seed, categories };
+            let summary = build_co3d_retrieve(&co3d_root, &out, &options, &mut |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            let total = summary.train.images + summary.test.images;
+            let inst = summary.train.instances + summary.test.instances;
+            emit(&format!(
+                "CO3D-Retrieve: {total} images of {inst} object instances\n"
+            ));
+            print_counts("train", &summary.train);
+            print_counts("test", &summary.test);
+            emit(&format!(
+                "  {} of {} sequences skipped (coverage too small){}\n",
+                summary.skipped.len(),
+                summary.sequences_seen,
+                if summary.skipped.is_empty() {
+                    ""
+                } else {
+                    "; reasons in summary.json"
+                }
+            ));
+            emit(&format!("wrote {}/{{train,test}}.jsonl\n", out.display()));
+            Ok(())
+        }
+        DatasetCommand::Sop {
+            root,
+            out,
+            no_check_files,
+        } => {
+            let out = out.unwrap_or_else(|| root.join("epirank"));
+            let s = epirank_data::sop::build_sop(&root, &out, !no_check_files)?;
+            emit("Stanford Online Products:\n");
+            print_counts("train", &s.train);
+            print_counts("test", &s.test);
+            emit(&format!("wrote {}/{{train,test}}.jsonl\n", out.display()));
+            Ok(())
+        }
+        DatasetCommand::Folder {
+            root,
+            csv,
+            cameras,
+            split,
+            out,
+        } => {
+            let mut records = match &csv {
+                Some(c) => epirank_data::folder::read_csv(c, &split)?,
+                None => epirank_data::folder::scan_folder(&root, &split)?,
+            };
+            for r in &records {
+                if !root.join(&r.path).is_file() {
+                    anyhow::bail!(
+                        "{}: image {} does not exist under {}",
+                        csv.as_ref().unwrap_or(&root).display(),
+                        r.path,
+                        root.display()
+                    );
+                }
+            }
+            if let Some(c) = &cameras {
+                epirank_data::folder::attach_cameras(&mut records, c)?;
+            }
+            let out = out.unwrap_or_else(|| root.join("manifest.jsonl"));
+            let abs =
+                std::fs::canonicalize(&root).with_context(|| format!("{}", root.display()))?;
+            write_atomic(&out, to_jsonl(&records).as_bytes())?;
+            let info = out
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .map_or_else(|| PathBuf::from(DATASET_INFO), |p| p.join(DATASET_INFO));
+            write_atomic(&info, dataset_info_json(&abs).as_bytes())?;
+            emit("folder dataset:\n");
+            print_counts(&split, &count(&records));
+            emit(&format!("wrote {}\n", out.display()));
+            Ok(())
+        }
+    }
+}

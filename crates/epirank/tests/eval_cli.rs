@@ -1,0 +1,263 @@
+//! `epirank dataset` + `epirank eval` end to end: synth → CO3D-Retrieve →
+//! rankings / stores → metrics.json, and the errors around them.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use epirank_data::manifest::Manifest;
+use epirank_retrieval::store::{write_store, StoreMeta, STORE_FORMAT, STORE_VERSION};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_epirank"))
+        .args(args)
+        .output()
+        .expect("run epirank")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A tiny synth dataset and its CO3D-Retrieve manifests.
+fn dataset(dir: &Path) -> PathBuf {
+    let root = dir.join("synth");
+    ok(&[
+        "synth",
+        "--out",
+        s(&root),
+        "--categories",
+        "2",
+        "--instances-per-category",
+        "4",
+        "--frames",
+        "15",
+        "--size",
+        "48",
+    ]);
+    let out = dir.join("retrieve");
+    let text = ok(&[
+        "dataset",
+        "co3d-retrieve",
+        "--co3d-root",
+        s(&root),
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        text.contains("CO3D-Retrieve: 40 images of 8 object instances"),
+        "{text}"
+    );
+    out
+}
+
+fn metrics(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn rankings_and_stores_evaluate_to_the_expected_metrics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = dataset(tmp.path());
+    let test = out.join("test.jsonl");
+    let m = Manifest::read(&test, None).unwrap();
+    assert_eq!(m.len(), 20);
+
+    // A perfect ranking: each query's own instance first.
+    let mut lines = String::new();
+    for r in &m.records {
+        let mut ranked: Vec<&str> = m
+            .records
+            .iter()
+            .filter(|o| o.instance == r.instance)
+            .map(|o| o.path.as_str())
+            .collect();
+        ranked.extend(
+            m.records
+                .iter()
+                .filter(|o| o.instance != r.instance)
+                .map(|o| o.path.as_str()),
+        );
+        lines += &serde_json::json!({"query": r.path, "ranked": ranked}).to_string();
+        lines.push('\n');
+    }
+    let rk = tmp.path().join("perfect.jsonl");
+    std::fs::write(&rk, &lines).unwrap();
+    let e1 = tmp.path().join("e1");
+    let table = ok(&[
+        "eval",
+        "--manifest",
+        s(&test),
+        "--ranking",
+        s(&rk),
+        "--out",
+        s(&e1),
+    ]);
+    assert!(table.contains("| all"), "{table}");
+    let v = metrics(&e1);
+    for k in ["R@1", "R@10", "R@50", "mAP"] {
+        assert_eq!(v[k], 100.0, "{k}: {v}");
+    }
+    // Refuses to overwrite without --force.
+    let again = run(&[
+        "eval",
+        "--manifest",
+        s(&test),
+        "--ranking",
+        s(&rk),
+        "--out",
+        s(&e1),
+    ]);
+    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--force"));
+
+    // A partial, adversarial ranking: every query lists only negatives;
+    // positives then follow in manifest order. Each instance has 5 views, so
+    // a query's 4 positives rank right after the listed negatives.
+    let mut lines = String::new();
+    for r in &m.records {
+        let neg: Vec<&str> = m
+            .records
+            .iter()
+            .filter(|o| o.instance != r.instance)
+            .map(|o| o.path.as_str())
+            .collect();
+        lines += &serde_json::json!({"query": r.path, "ranked": neg}).to_string();
+        lines.push('\n');
+    }
+    std::fs::write(&rk, &lines).unwrap();
+    let e2 = tmp.path().join("e2");
+    ok(&[
+        "eval",
+        "--manifest",
+        s(&test),
+        "--ranking",
+        s(&rk),
+        "--out",
+        s(&e2),
+    ]);
+    let v = metrics(&e2);
+    assert_eq!(
+        (v["R@1"].as_f64().unwrap(), v["R@10"].as_f64().unwrap()),
+        (0.0, 0.0)
+    );
+    assert_eq!(v["R@50"], 100.0);
+    // All 15 negatives are listed, so the 4 positives rank 16..19:
+    // AP = mean over p = 1..4 of p / (15 + p).
+    let ap: f64 = (1..=4).map(|p| p as f64 / (15 + p) as f64).sum::<f64>() / 4.0;
+    assert!(
+        (v["mAP"].as_f64().unwrap() - 100.0 * ap).abs() < 1e-9,
+        "{v}"
+    );
+
+    // A store whose descriptors are one-hot per instance: perfect retrieval.
+    let labels = m.instance_labels();
+    let dim = 8;
+    let mut global = vec![0f32; m.len() * dim];
+    for (i, &l) in labels.iter().enumerate() {
+        global[i * dim + l as usize] = 1.0;
+    }
+    let meta = |hash: &str| StoreMeta {
+        format: STORE_FORMAT.into(),
+        version: STORE_VERSION,
+        manifest_hash: hash.into(),
+        model_hash: "test".into(),
+        image_size: 48,
+        grid: 7,
+        n: m.len(),
+        dim,
+    };
+    let st = tmp.path().join("store.safetensors");
+    write_store(&st, &global, None, &meta(&m.hash)).unwrap();
+    let e3 = tmp.path().join("e3");
+    ok(&[
+        "eval",
+        "--manifest",
+        s(&test),
+        "--store",
+        s(&st),
+        "--out",
+        s(&e3),
+    ]);
+    assert_eq!(metrics(&e3)["mAP"], 100.0);
+    // A store made from another manifest is refused, saying so.
+    write_store(&st, &global, None, &meta("0123")).unwrap();
+    let bad = run(&[
+        "eval",
+        "--manifest",
+        s(&test),
+        "--store",
+        s(&st),
+        "--out",
+        s(&tmp.path().join("e4")),
+    ]);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("was made from manifest 0123"),
+        "{err}"
+    );
+}
+
+#[test]
+fn bad_ranking_files_name_the_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = dataset(tmp.path());
+    let test = out.join("test.jsonl");
+    let m = Manifest::read(&test, None).unwrap();
+    let rk = tmp.path().join("r.jsonl");
+    let q = &m.records[0].path;
+    for (text, needle) in [
+        (
+            format!("{{\"query\": \"{q}\", \"ranked\": [\"nope.jpg\"]}}\n"),
+            "line 1: ranked item \"nope.jpg\" is not in the evaluated split",
+        ),
+        (
+            format!("{{\"query\": \"{q}\", \"ranked\": []}}\n{{bad\n"),
+            "line 2: malformed JSON",
+        ),
+        (
+            format!("{{\"query\": \"{q}\", \"ranked\": []}}\n"),
+            "19 of 20 queries have no ranking line",
+        ),
+    ] {
+        std::fs::write(&rk, text).unwrap();
+        let o = run(&[
+            "eval",
+            "--manifest",
+            s(&test),
+            "--ranking",
+            s(&rk),
+            "--out",
+            s(&tmp.path().join("x")),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(needle),
+            "expected {needle:?} in {err}"
+        );
+    }
+    // A manifest with two splits needs --split.
+    let both = tmp.path().join("both.jsonl");
+    let text = std::fs::read_to_string(out.join("train.jsonl")).unwrap()
+        + &std::fs::read_to_string(&test).unwrap();
+    std::fs::write(&both, text).unwrap();
+    std::fs::copy(out.join("dataset.json"), tmp.path().join("dataset.json")).unwrap();
+    let o = run(&[
+        "eval",
+        "--manifest",
+        s(&both),
+        "--ranking",
+        s(&rk),
+        "--out",
+        s(&tmp.path().join("y")),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("pass --split"));
+}
