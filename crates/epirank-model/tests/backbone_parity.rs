@@ -16,10 +16,8 @@
 #[path = "backbone_support.rs"]
 mod support;
 
-use epirank_model::backbone::{
-    load_safetensors_strict, normalize, Backbone, BackboneKind, Lite0Tap, LoadOptions, LITE0_MEAN,
-    LITE0_STD,
-};
+use epirank_model::backbone::{normalize, Backbone, BackboneKind, Lite0Tap, LITE0_MEAN, LITE0_STD};
+use epirank_model::weights::{load_strict_report, LoadOptions};
 use support::*;
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
@@ -90,10 +88,10 @@ fn lite0_chelsea_matches_pytorch() {
 #[test]
 fn resnet50_random_weights_match_pytorch() {
     let dir = generated_fixture("resnet50");
-    let vs = VarStore::new(Device::Cpu);
+    let mut vs = VarStore::new(Device::Cpu);
     let backbone = Backbone::new(vs.root(), BackboneKind::ResNet50);
     let weights = dir.join("weights.safetensors");
-    let report = match load_safetensors_strict(&vs, &weights, &LoadOptions::default()) {
+    let report = match load_strict_report(&mut vs, &weights, "", &LoadOptions::default()) {
         Ok(r) => r,
         Err(e) => panic!("{e}"),
     };

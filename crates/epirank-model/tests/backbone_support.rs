@@ -5,7 +5,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use epirank_model::backbone::{load_safetensors_strict, Lite0, Lite0Tap, LoadOptions};
+use epirank_model::backbone::{Lite0, Lite0Tap};
+use epirank_model::weights::{load_strict, LoadOptions};
 use sha2::{Digest, Sha256};
 use tch::{nn::VarStore, Device, Tensor};
 
@@ -44,10 +45,10 @@ pub fn lite0_weights() -> PathBuf {
 
 /// Lite0 with the pretrained ImageNet weights (classifier included), on CPU.
 pub fn pretrained_lite0(tap: Lite0Tap) -> (VarStore, Lite0) {
-    let vs = VarStore::new(Device::Cpu);
+    let mut vs = VarStore::new(Device::Cpu);
     let model = Lite0::new(vs.root(), tap);
     let path = lite0_weights();
-    if let Err(e) = load_safetensors_strict(&vs, &path, &LoadOptions::default()) {
+    if let Err(e) = load_strict(&mut vs, &path, "", &LoadOptions::default()) {
         panic!("{e}");
     }
     (vs, model)

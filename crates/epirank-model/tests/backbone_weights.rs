@@ -4,9 +4,9 @@
 //!
 //! Run: `cargo test -p epirank-model --test backbone_weights`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use epirank_model::backbone::{load_safetensors_strict, LoadOptions, WeightsError};
+use epirank_model::weights::{load_strict_report, LoadOptions, WeightsError};
 use tch::{nn, nn::VarStore, Device, Kind, Tensor};
 
 /// A conv + BN + linear store named like a PyTorch module: `conv.weight`, `bn.*`, `fc.*`.
@@ -54,10 +54,10 @@ fn write(name: &str, tensors: &[(String, Tensor)]) -> PathBuf {
 
 #[test]
 fn loads_everything_including_running_stats() {
-    let (vs, bn) = tiny();
+    let (mut vs, bn) = tiny();
     let path = write("ok", &full());
     let report =
-        load_safetensors_strict(&vs, &path, &LoadOptions::default()).map_err(|e| e.to_string());
+        load_strict_report(&mut vs, &path, "", &LoadOptions::default()).map_err(|e| e.to_string());
     let report = report.unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(report.loaded, 7);
     assert_eq!(report.skipped, vec!["bn.num_batches_tracked".to_string()]);
@@ -67,13 +67,13 @@ fn loads_everything_including_running_stats() {
 
 #[test]
 fn missing_tensor_is_named() {
-    let (vs, _) = tiny();
+    let (mut vs, _) = tiny();
     let tensors: Vec<_> = full()
         .into_iter()
         .filter(|(n, _)| n != "bn.running_var")
         .collect();
     let path = write("missing", &tensors);
-    match load_safetensors_strict(&vs, &path, &LoadOptions::default()) {
+    match load_strict_report(&mut vs, &path, "", &LoadOptions::default()) {
         Err(WeightsError::Missing { names, .. }) => {
             assert_eq!(names, vec!["bn.running_var".to_string()])
         }
@@ -83,14 +83,14 @@ fn missing_tensor_is_named() {
 
 #[test]
 fn unexpected_tensor_is_named_and_num_batches_tracked_can_be_strict() {
-    let (vs, _) = tiny();
+    let (mut vs, _) = tiny();
     let mut tensors = full();
     tensors.push((
         "head.extra".into(),
         Tensor::zeros([1], (Kind::Float, Device::Cpu)),
     ));
     let path = write("unexpected", &tensors);
-    let err = load_safetensors_strict(&vs, &path, &LoadOptions::default()).err();
+    let err = load_strict_report(&mut vs, &path, "", &LoadOptions::default()).err();
     let msg = err.as_ref().map(ToString::to_string).unwrap_or_default();
     assert!(
         matches!(err, Some(WeightsError::Unexpected { ref names, .. }) if names == &["head.extra"]),
@@ -102,7 +102,7 @@ fn unexpected_tensor_is_named_and_num_batches_tracked_can_be_strict() {
         ..LoadOptions::default()
     }
     .skip_prefix("head.");
-    match load_safetensors_strict(&vs, &path, &strict) {
+    match load_strict_report(&mut vs, &path, "", &strict) {
         Err(WeightsError::Unexpected { names, .. }) => {
             assert_eq!(names, vec!["bn.num_batches_tracked".to_string()])
         }
@@ -112,11 +112,11 @@ fn unexpected_tensor_is_named_and_num_batches_tracked_can_be_strict() {
 
 #[test]
 fn shape_mismatch_names_both_shapes() {
-    let (vs, _) = tiny();
+    let (mut vs, _) = tiny();
     let mut tensors = full();
     tensors[0].1 = Tensor::zeros([4, 3, 5, 5], (Kind::Float, Device::Cpu));
     let path = write("shape", &tensors);
-    let err = load_safetensors_strict(&vs, &path, &LoadOptions::default()).err();
+    let err = load_strict_report(&mut vs, &path, "", &LoadOptions::default()).err();
     let msg = err.as_ref().map(ToString::to_string).unwrap_or_default();
     match err {
         Some(WeightsError::Shape {
@@ -139,23 +139,24 @@ fn shape_mismatch_names_both_shapes() {
 
 #[test]
 fn skipped_prefix_is_exempt_on_both_sides() {
-    let (vs, _) = tiny();
+    let (mut vs, _) = tiny();
     let tensors: Vec<_> = full()
         .into_iter()
         .filter(|(n, _)| !n.starts_with("fc."))
         .collect();
     let path = write("nofc", &tensors);
     let opts = LoadOptions::default().skip_prefix("fc.");
-    let report = load_safetensors_strict(&vs, &path, &opts).map_err(|e| e.to_string());
+    let report = load_strict_report(&mut vs, &path, "", &opts).map_err(|e| e.to_string());
     assert_eq!(report.map(|r| r.loaded), Ok(5));
 }
 
 #[test]
 fn unreadable_file_suggests_setup() {
-    let (vs, _) = tiny();
-    let err = load_safetensors_strict(
-        &vs,
-        "/nonexistent/weights.safetensors",
+    let (mut vs, _) = tiny();
+    let err = load_strict_report(
+        &mut vs,
+        Path::new("/nonexistent/weights.safetensors"),
+        "",
         &LoadOptions::default(),
     );
     let msg = err.err().map(|e| e.to_string()).unwrap_or_default();

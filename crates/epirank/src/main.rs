@@ -28,6 +28,8 @@ enum Command {
     Dataset(cmd::dataset::DatasetArgs),
     /// Evaluate a descriptor store or a ranking file: R@1/10/50 and mAP.
     Eval(cmd::eval::EvalArgs),
+    /// Extract global (and local) descriptors of a manifest's images into a store.
+    Extract(cmd::extract::ExtractArgs),
     /// Model inspection: run the RRT on given tokens (parity checks).
     Model(cmd::model::ModelArgs),
     /// Synthetic multi-view object benchmark in the CO3Dv2 layout: generate, check, contact sheet.
@@ -40,6 +42,7 @@ fn main() {
         Command::Geometry(args) => cmd::geometry::run(args),
         Command::Dataset(args) => cmd::dataset::run(args),
         Command::Eval(args) => cmd::eval::run(args),
+        Command::Extract(args) => cmd::extract::run(args),
         Command::Model(args) => cmd::model::run(args),
         Command::Synth(args) => cmd::synth::run(args),
     };

@@ -295,7 +295,7 @@ pub struct Lite0 {
 
 impl Lite0 {
     /// Registers all 16 blocks under `p` (`p / "_blocks" / 3 / "_expand_conv"`, …).
-    /// Random weights; load `efficientnet_lite0.safetensors` with [`super::load_safetensors_strict`].
+    /// Random weights; load `efficientnet_lite0.safetensors` with [`crate::weights::load_strict`].
     pub fn new(p: nn::Path, tap: Lite0Tap) -> Self {
         let stem = SameConv::new(&p / "_conv_stem", 3, STEM_CHANNELS, 3, 2, 1);
         let bn0 = bn(&p / "_bn0", STEM_CHANNELS);

@@ -6,8 +6,9 @@
 //! - [`Lite0`] (`lite0.rs`): EfficientNet-Lite0, the shipped CPU default, C = 320
 //!   or 1280 depending on [`Lite0Tap`].
 //! - [`Backbone`]: one enum over both, built from a [`BackboneKind`].
-//! - [`load_safetensors_strict`] (`weights.rs`): checkpoint loading that names
-//!   every missing, unexpected or mis-shaped tensor.
+//!
+//! Load pretrained checkpoints with [`crate::weights::load_strict`], which
+//! names every missing, unexpected or mis-shaped tensor.
 //!
 //! Input normalisation differs: ResNet-50 expects ImageNet mean/std
 //! ([`IMAGENET_MEAN`], [`IMAGENET_STD`]); the Lite0 weights expect TF-Lite's
@@ -18,13 +19,9 @@
 
 pub mod lite0;
 pub mod resnet;
-pub mod weights;
 
 pub use lite0::{Lite0, Lite0Maps, Lite0Tap, LITE0_MEAN, LITE0_STD};
 pub use resnet::ResNet50;
-pub use weights::{
-    load_safetensors_strict, load_tensors_strict, LoadOptions, LoadReport, WeightsError,
-};
 
 use tch::{nn, Tensor};
 
@@ -65,7 +62,8 @@ impl BackboneKind {
     }
 
     /// Name prefix of the ImageNet classifier in the checkpoint (`fc.` / `_fc.`),
-    /// for [`LoadOptions::skip_prefix`] when only features are needed.
+    /// for [`LoadOptions::skip_prefix`](crate::weights::LoadOptions::skip_prefix)
+    /// when only features are needed.
     pub fn classifier_prefix(self) -> &'static str {
         match self {
             BackboneKind::ResNet50 => "fc.",

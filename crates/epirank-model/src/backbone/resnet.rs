@@ -4,7 +4,7 @@
 //! torchvision's structure and parameter names exactly (`conv1.weight`, `bn1.*`,
 //! `layer1.0.conv1.weight`, `layer1.0.downsample.0.weight`,
 //! `layer1.0.downsample.1.*`, …, `fc.weight`), so a torchvision `state_dict`
-//! converted to safetensors loads with [`super::load_safetensors_strict`].
+//! converted to safetensors loads with [`crate::weights::load_strict`].
 //! Bottleneck "v1.5": the stride sits on the 3×3 conv2, not on conv1.
 //! BatchNorm eps 1e-5, momentum 0.1 (PyTorch defaults).
 //!
@@ -108,7 +108,7 @@ pub struct ResNet50 {
 
 impl ResNet50 {
     /// Registers all variables under `p` (`p / "conv1" / "weight"`, …). Weights
-    /// are initialised randomly; load a checkpoint with [`super::load_safetensors_strict`].
+    /// are initialised randomly; load a checkpoint with [`crate::weights::load_strict`].
     pub fn new(p: nn::Path) -> Self {
         let conv1 = conv(&p / "conv1", 3, BASE_WIDTH, 7, 2, 3);
         let bn1 = bn(&p / "bn1", BASE_WIDTH);

@@ -2,6 +2,7 @@
 
 pub mod dataset;
 pub mod eval;
+pub mod extract;
 pub mod geometry;
 pub mod model;
 pub mod synth;

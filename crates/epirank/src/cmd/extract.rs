@@ -1,0 +1,385 @@
+//! `epirank extract`: global descriptors (and optionally local tokens) of
+//! every image of a manifest, into a descriptor store (DESIGN.md).
+//!
+//! `--model pretrained` is the frozen ImageNet baseline of Table 1 on the
+//! shipped EfficientNet-Lite0: the backbone map is the local tokens, its
+//! average-pooled, L2-normalised map the global descriptor. `--model CKPT`
+//! uses a trained checkpoint's heads (`remap`, `remap_local`).
+//!
+//! Extraction is batched, shows progress, and resumes: finished chunks are
+//! kept in `<out>.partial/` and a re-run with the same manifest and model
+//! continues after the last one. A store made from another manifest or
+//! model is refused; the same one is reported as done.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use epirank_data::manifest::Manifest;
+use epirank_data::pipeline::{LoadJob, Loader, Normalization, OnError};
+use epirank_model::backbone::BackboneKind;
+use epirank_model::model::{pretrained_embedding, ModelConfig, RetrievalModel};
+use epirank_retrieval::store::{self, StoreMeta, STORE_FORMAT, STORE_VERSION};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use tch::{Device, Kind, Tensor};
+
+use crate::device::DeviceOpts;
+use crate::output::emit;
+
+/// Images per resumable chunk (default of the hidden `--chunk`).
+const CHUNK: usize = 256;
+/// Batches decoded ahead of the network.
+const QUEUE: usize = 2;
+
+#[derive(Args, Clone)]
+pub struct ExtractArgs {
+    /// Manifest (JSONL) of the images.
+    #[arg(long)]
+    pub manifest: PathBuf,
+    /// `pretrained` (ImageNet EfficientNet-Lite0) or a checkpoint path.
+    #[arg(long, default_value = "pretrained")]
+    pub model: String,
+    /// Output store (safetensors; its sidecar is <out>.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Network input size (224 → 7×7 tokens, 448 → 14×14).
+    #[arg(long, default_value_t = 224)]
+    pub size: u32,
+    /// Black out backgrounds with the manifest's masks (Table 1, "masked").
+    #[arg(long)]
+    pub masked: bool,
+    /// Also store the local tokens [N, s², C].
+    #[arg(long)]
+    pub local: bool,
+    /// Images per batch.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Skip unreadable images instead of stopping (they are counted; the store then refuses to be written).
+    #[arg(long)]
+    pub skip_bad: bool,
+    /// Images per resumable chunk.
+    #[arg(long, default_value_t = CHUNK, hide = true)]
+    pub chunk: usize,
+    /// Stop after this many new chunks, as an interruption would (tests).
+    #[arg(long, hide = true)]
+    pub stop_after_chunks: Option<usize>,
+    #[command(flatten)]
+    pub device: DeviceOpts,
+}
+
+/// The pretrained Lite0 weights converted by `scripts/setup.sh`.
+pub fn lite0_weights() -> Result<PathBuf> {
+    let dir = match std::env::var_os("EPIRANK_CACHE") {
+        Some(d) => PathBuf::from(d),
+        None => {
+            PathBuf::from(std::env::var_os("HOME").context("HOME is not set; set EPIRANK_CACHE")?)
+                .join(".cache/epirank")
+        }
+    };
+    let p = dir.join("efficientnet_lite0.safetensors");
+    if !p.is_file() {
+        bail!("{} not found: run `bash scripts/setup.sh`, which converts the pretrained EfficientNet-Lite0 weights once", p.display());
+    }
+    Ok(p)
+}
+
+fn sha256_file(p: &Path) -> Result<String> {
+    let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+    Ok(Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+/// A loaded model and how it embeds.
+pub struct Extractor {
+    pub model: RetrievalModel,
+    pub pretrained: bool,
+    /// Identifies the model in stores.
+    pub model_hash: String,
+}
+
+impl Extractor {
+    /// Builds the model named by `--model` at `size` px on `device`.
+    pub fn new(spec: &str, size: u32, device: Device) -> Result<Self> {
+        if spec == "pretrained" {
+            let w = lite0_weights()?;
+            let config = ModelConfig {
+                image_size: size,
+                ..ModelConfig::default()
+            };
+            let mut model = RetrievalModel::new(config, device);
+            model.load_backbone(&w)?;
+            let tap = match config.backbone {
+                BackboneKind::Lite0 { tap } => format!("{tap:?}").to_lowercase(),
+                BackboneKind::ResNet50 => "layer4".into(),
+            };
+            let model_hash = format!("pretrained-lite0-{tap}-{}", &sha256_file(&w)?[..16]);
+            Ok(Self {
+                model,
+                pretrained: true,
+                model_hash,
+            })
+        } else {
+            let p = PathBuf::from(spec);
+            let mut model = RetrievalModel::load(&p, device)?;
+            if model.config.image_size != size {
+                model.config.image_size = size; // heads are size-agnostic; s follows the input
+            }
+            Ok(Self {
+                model,
+                pretrained: false,
+                model_hash: sha256_file(&p)?,
+            })
+        }
+    }
+
+    /// The pipeline normalisation this backbone expects.
+    pub fn normalization(&self) -> Normalization {
+        let (m, s) = self.model.config.backbone.mean_std();
+        Normalization {
+            mean: m.map(|v| v as f32),
+            std: s.map(|v| v as f32),
+        }
+    }
+
+    /// Normalised images `[B, 3, S, S]` → (global `[B, D]`, local `[B, s², C]`).
+    pub fn embed(&self, x: &Tensor) -> (Tensor, Tensor) {
+        tch::no_grad(|| {
+            let fmap = self.model.features(x, false);
+            let e = if self.pretrained {
+                pretrained_embedding(&fmap)
+            } else {
+                self.model.heads(&fmap)
+            };
+            let (b, c, h, w) = e.local.size4().expect("local is [B, C, s, s]");
+            (
+                e.global,
+                e.local.permute([0, 2, 3, 1]).reshape([b, h * w, c]),
+            )
+        })
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct PartialMeta {
+    store: StoreMeta,
+    local: bool,
+    masked: bool,
+    chunk: usize,
+}
+
+fn chunk_path(dir: &Path, i: usize) -> PathBuf {
+    dir.join(format!("chunk_{i:06}.safetensors"))
+}
+
+/// Extracts `args.manifest` into `args.out`; returns the store path.
+pub fn extract(args: &ExtractArgs) -> Result<PathBuf> {
+    let manifest = Manifest::read(&args.manifest, None)?;
+    let device = args.device.resolve()?;
+    let ex = Extractor::new(&args.model, args.size, device)?;
+    let model_hash = if args.masked {
+        format!("{}+masked", ex.model_hash)
+    } else {
+        ex.model_hash.clone()
+    };
+    let grid = ex.model.config.grid() as u32;
+    let dim = if ex.pretrained {
+        ex.model.config.backbone.out_channels()
+    } else {
+        epirank_model::model::EMBED_DIM
+    } as usize;
+    let meta = StoreMeta {
+        format: STORE_FORMAT.into(),
+        version: STORE_VERSION,
+        manifest_hash: manifest.hash.clone(),
+        model_hash,
+        image_size: args.size,
+        grid,
+        n: manifest.len(),
+        dim,
+    };
+    if args.out.exists() {
+        let have = store::read_meta(&args.out)?;
+        store::check_store(
+            &args.out,
+            &have,
+            &meta.manifest_hash,
+            Some(&meta.model_hash),
+        )?;
+        if have != meta {
+            bail!(
+                "{} exists with other settings ({have:?}); choose another --out or delete it",
+                args.out.display()
+            );
+        }
+        emit(&format!(
+            "{} already extracted ({} images)\n",
+            args.out.display(),
+            have.n
+        ));
+        return Ok(args.out.clone());
+    }
+    let partial = PathBuf::from(format!("{}.partial", args.out.display()));
+    let pmeta = PartialMeta {
+        store: meta.clone(),
+        local: args.local,
+        masked: args.masked,
+        chunk: args.chunk,
+    };
+    let pmeta_path = partial.join("meta.json");
+    if partial.exists() {
+        let text = std::fs::read_to_string(&pmeta_path).with_context(|| {
+            format!(
+                "{} exists but has no meta.json; delete it",
+                partial.display()
+            )
+        })?;
+        let old: PartialMeta = serde_json::from_str(&text)
+            .with_context(|| format!("{}: malformed", pmeta_path.display()))?;
+        if old != pmeta {
+            bail!("{} holds an unfinished extraction with other settings; delete it or choose another --out", partial.display());
+        }
+    } else {
+        std::fs::create_dir_all(&partial)
+            .with_context(|| format!("creating {}", partial.display()))?;
+        std::fs::write(&pmeta_path, serde_json::to_string_pretty(&pmeta)?)?;
+    }
+    if args.chunk == 0 || args.batch == 0 {
+        bail!("--chunk and --batch must be positive");
+    }
+    let chunk = args.chunk;
+    let n_chunks = manifest.len().div_ceil(chunk);
+    let done: Vec<bool> = (0..n_chunks)
+        .map(|i| chunk_path(&partial, i).is_file())
+        .collect();
+    let todo: Vec<usize> = (0..n_chunks).filter(|&i| !done[i]).collect();
+    let bar = ProgressBar::new(manifest.len() as u64).with_style(
+        ProgressStyle::with_template("extract [{bar:30}] {pos}/{len} images {per_sec} eta {eta}")
+            .expect("valid template"),
+    );
+    bar.set_position(((n_chunks - todo.len()) * chunk).min(manifest.len()) as u64);
+    let norm = ex.normalization();
+    let t0 = Instant::now();
+    let mut fresh = 0usize;
+    for (k, &c) in todo.iter().enumerate() {
+        if args.stop_after_chunks == Some(k) {
+            bar.abandon();
+            emit(&format!("stopped after {k} chunks; re-run to resume\n"));
+            return Ok(partial);
+        }
+        let range = c * chunk..((c + 1) * chunk).min(manifest.len());
+        let jobs: Vec<LoadJob> = range
+            .clone()
+            .map(|i| {
+                let mask = if args.masked {
+                    Some(manifest.mask_path(i).with_context(|| {
+                        format!(
+                            "{} line {}: --masked needs a mask",
+                            manifest.source.display(),
+                            i + 1
+                        )
+                    }))
+                } else {
+                    None
+                };
+                Ok(LoadJob {
+                    image: manifest.image_path(i),
+                    mask: mask.transpose()?,
+                    has_camera: manifest.records[i].camera.is_some(),
+                    augment_seed: None,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let on_error = if args.skip_bad {
+            OnError::Skip
+        } else {
+            OnError::Fail
+        };
+        let (mut globals, mut locals) = (Vec::new(), Vec::new());
+        let mut skipped = Vec::new();
+        for batch in Loader::start(jobs, args.size, norm, args.batch, QUEUE, on_error) {
+            let batch = batch?;
+            skipped.extend(
+                batch
+                    .skipped
+                    .iter()
+                    .map(|(i, e)| format!("{}: {e}", manifest.records[range.start + i].path)),
+            );
+            if batch.samples.is_empty() {
+                continue;
+            }
+            let px: Vec<f32> = batch
+                .samples
+                .iter()
+                .flat_map(|s| s.pixels.iter().copied())
+                .collect();
+            let s = args.size as i64;
+            let x = Tensor::from_slice(&px)
+                .view([batch.samples.len() as i64, 3, s, s])
+                .to_device(device);
+            let (g, l) = ex.embed(&x);
+            globals.push(g.to_device(Device::Cpu));
+            if args.local {
+                locals.push(l.to_device(Device::Cpu));
+            }
+            bar.inc(batch.samples.len() as u64);
+            fresh += batch.samples.len();
+        }
+        if !skipped.is_empty() {
+            bar.abandon();
+            bail!("{} unreadable images (skipped with --skip-bad; a store must cover every record), e.g. {}", skipped.len(), skipped[0]);
+        }
+        let mut named = vec![("global".to_string(), Tensor::cat(&globals, 0))];
+        if args.local {
+            named.push(("local".to_string(), Tensor::cat(&locals, 0)));
+        }
+        epirank_model::weights::write_named_atomic(&named, &chunk_path(&partial, c))?;
+    }
+    bar.finish_and_clear();
+    // Assemble the store from the chunks.
+    let mut g_all = Vec::with_capacity(manifest.len() * dim);
+    let mut l_all = Vec::new();
+    let mut cells_c = (0usize, 0usize);
+    for c in 0..n_chunks {
+        let t = epirank_model::weights::read_tensors(&chunk_path(&partial, c))?;
+        let g = t
+            .get("global")
+            .context("chunk without global")?
+            .to_kind(Kind::Float)
+            .contiguous();
+        g_all.extend(Vec::<f32>::try_from(g.flatten(0, -1))?);
+        if args.local {
+            let l = t
+                .get("local")
+                .context("chunk without local")?
+                .to_kind(Kind::Float)
+                .contiguous();
+            let sz = l.size();
+            cells_c = (sz[1] as usize, sz[2] as usize);
+            l_all.extend(Vec::<f32>::try_from(l.flatten(0, -1))?);
+        }
+    }
+    let local = args
+        .local
+        .then_some((l_all.as_slice(), cells_c.0, cells_c.1));
+    store::write_store(&args.out, &g_all, local, &meta)?;
+    std::fs::remove_dir_all(&partial).ok();
+    let secs = t0.elapsed().as_secs_f64();
+    emit(&format!(
+        "extracted {} images ({} now) into {} — {:.1} images/s on {:?}\n",
+        manifest.len(),
+        fresh,
+        args.out.display(),
+        fresh as f64 / secs.max(1e-9),
+        device
+    ));
+    Ok(args.out.clone())
+}
+
+pub fn run(args: ExtractArgs) -> Result<()> {
+    extract(&args).map(|_| ())
+}

@@ -1,0 +1,126 @@
+//! `epirank extract` with the pretrained Lite0 on synth output: store
+//! contents, resume after an interruption, refusal of mismatched stores.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use epirank_retrieval::store::{read_global, read_meta};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_epirank"))
+        .args(args)
+        .output()
+        .expect("run epirank")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn extract_resume_and_refuse() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("synth");
+    ok(&[
+        "synth",
+        "--out",
+        s(&root),
+        "--categories",
+        "2",
+        "--instances-per-category",
+        "4",
+        "--frames",
+        "15",
+        "--size",
+        "64",
+    ]);
+    let ret = tmp.path().join("ret");
+    ok(&[
+        "dataset",
+        "co3d-retrieve",
+        "--co3d-root",
+        s(&root),
+        "--out",
+        s(&ret),
+    ]);
+    let test = ret.join("test.jsonl");
+    let common = [
+        "--manifest",
+        s(&test),
+        "--device",
+        "cpu",
+        "--size",
+        "64",
+        "--batch",
+        "4",
+        "--chunk",
+        "6",
+        "--local",
+    ];
+
+    // Uninterrupted reference run.
+    let a = tmp.path().join("a.safetensors");
+    let text = ok(&[&["extract", "--out", s(&a)], &common[..]].concat());
+    assert!(text.contains("extracted 20 images (20 now)"), "{text}");
+    let ga = read_global(&a).unwrap();
+    let meta = read_meta(&a).unwrap();
+    assert_eq!((ga.n, ga.dim, meta.grid), (20, 320, 2));
+    for row in ga.data.chunks(ga.dim) {
+        let n: f32 = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-4, "global descriptor norm {n}");
+    }
+
+    // Interrupted after 2 of 4 chunks, then resumed: identical store.
+    let b = tmp.path().join("b.safetensors");
+    let text = ok(&[
+        &["extract", "--out", s(&b), "--stop-after-chunks", "2"],
+        &common[..],
+    ]
+    .concat());
+    assert!(text.contains("stopped after 2 chunks"), "{text}");
+    assert!(!b.exists() && tmp.path().join("b.safetensors.partial").is_dir());
+    let text = ok(&[&["extract", "--out", s(&b)], &common[..]].concat());
+    assert!(
+        text.contains("(8 now)"),
+        "resumed run should only do the last 8 images: {text}"
+    );
+    assert_eq!(read_global(&b).unwrap().data, ga.data);
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "local tokens differ after resume"
+    );
+    assert!(!tmp.path().join("b.safetensors.partial").exists());
+
+    // Same settings again: reported as done. Another model (masked input): refused.
+    assert!(ok(&[&["extract", "--out", s(&a)], &common[..]].concat()).contains("already extracted"));
+    let out = run(&[&["extract", "--out", s(&a), "--masked"], &common[..]].concat());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("was made by model"),
+        "{err}"
+    );
+
+    // The store evaluates.
+    let ev = tmp.path().join("ev");
+    let table = ok(&[
+        "eval",
+        "--manifest",
+        s(&test),
+        "--store",
+        s(&a),
+        "--out",
+        s(&ev),
+    ]);
+    assert!(table.contains("| all"), "{table}");
+}
