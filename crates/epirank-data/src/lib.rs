@@ -7,6 +7,7 @@ pub mod co3d_retrieve;
 pub mod error;
 pub mod folder;
 pub mod manifest;
+pub mod pairs;
 pub mod pipeline;
 pub mod ply;
 pub mod sop;
