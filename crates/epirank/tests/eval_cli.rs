@@ -1,32 +1,14 @@
 //! `epirank dataset` + `epirank eval` end to end: synth → CO3D-Retrieve →
 //! rankings / stores → metrics.json, and the errors around them.
 
+mod common;
+
+use common::{ok, run, s};
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use epirank_data::manifest::Manifest;
 use epirank_retrieval::store::{write_store, StoreMeta, STORE_FORMAT, STORE_VERSION};
-
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_epirank"))
-        .args(args)
-        .output()
-        .expect("run epirank")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 /// A tiny synth dataset and its CO3D-Retrieve manifests.
 fn dataset(dir: &Path) -> PathBuf {

@@ -1,31 +1,10 @@
 //! `epirank extract` with the pretrained Lite0 on synth output: store
 //! contents, resume after an interruption, refusal of mismatched stores.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
+use common::{ok, run, s};
 use epirank_retrieval::store::{read_global, read_meta};
-
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_epirank"))
-        .args(args)
-        .output()
-        .expect("run epirank")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 #[test]
 fn extract_resume_and_refuse() {
