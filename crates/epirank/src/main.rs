@@ -6,6 +6,7 @@
 mod cmd;
 mod device;
 mod output;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -28,6 +29,8 @@ enum Command {
     Dataset(cmd::dataset::DatasetArgs),
     /// Evaluate a descriptor store or a ranking file: R@1/10/50 and mAP.
     Eval(cmd::eval::EvalArgs),
+    /// The end-to-end demo: synth → frozen features → global head → RRT without/with the Epipolar Loss.
+    Demo(cmd::demo::DemoArgs),
     /// Extract global (and local) descriptors of a manifest's images into a store.
     Extract(cmd::extract::ExtractArgs),
     /// Model inspection: run the RRT on given tokens (parity checks).
@@ -42,6 +45,7 @@ fn main() {
         Command::Geometry(args) => cmd::geometry::run(args),
         Command::Dataset(args) => cmd::dataset::run(args),
         Command::Eval(args) => cmd::eval::run(args),
+        Command::Demo(args) => cmd::demo::run(args),
         Command::Extract(args) => cmd::extract::run(args),
         Command::Model(args) => cmd::model::run(args),
         Command::Synth(args) => cmd::synth::run(args),

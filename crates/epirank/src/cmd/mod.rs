@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod dataset;
+pub mod demo;
 pub mod eval;
 pub mod extract;
 pub mod geometry;
