@@ -458,3 +458,143 @@ pub fn attention_agreement(
     let _ = device;
     Ok((rows > 0).then(|| (mass / rows as f64, chance / rows as f64)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use epirank_model::model::ModelConfig;
+    use nalgebra::{Matrix3, Point3, Vector3};
+
+    /// A camera on a circle around the origin looking at it, 224² input.
+    fn orbit(az: f64) -> Camera {
+        let c = Point3::new(4.0 * az.cos(), 4.0 * az.sin(), 1.0);
+        let z = (-c.coords).normalize();
+        let x = z.cross(&Vector3::z()).normalize();
+        let y = z.cross(&x);
+        let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
+        Camera::new(
+            Camera::intrinsics(250.0, 250.0, 111.5, 111.5),
+            r,
+            -(r * c.coords),
+            224,
+            224,
+        )
+        .unwrap()
+    }
+
+    /// 6 instances × 3 views of random 320-channel 7×7 maps; views of an
+    /// instance share a base map plus noise, so they are learnable.
+    fn toy_cache() -> FeatureCache {
+        tch::manual_seed(1);
+        let base = Tensor::randn([6, 1, 320, 7, 7], (Kind::Float, Device::Cpu));
+        let maps = (base.expand([6, 3, 320, 7, 7], false)
+            + Tensor::randn([6, 3, 320, 7, 7], (Kind::Float, Device::Cpu)) * 0.5)
+            .reshape([18, 320, 7, 7]);
+        let labels = (0..18).map(|i| i / 3).collect();
+        let cameras = (0..18)
+            .map(|i| Some(orbit((i % 3) as f64 * 1.2566)))
+            .collect();
+        FeatureCache {
+            maps,
+            labels,
+            cameras,
+            s: 7,
+        }
+    }
+
+    fn snapshot(m: &RetrievalModel, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut v: Vec<_> =
+            m.vs.variables()
+                .into_iter()
+                .filter(|(k, _)| k.starts_with(prefix))
+                .map(|(k, t)| (k, t.detach().copy()))
+                .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn changed(before: &[(String, Tensor)], m: &RetrievalModel) -> bool {
+        let now = m.vs.variables();
+        before
+            .iter()
+            .any(|(k, t)| (t - &now[k]).abs().max().double_value(&[]) > 0.0)
+    }
+
+    #[test]
+    fn global_head_learns_and_nothing_else_moves() {
+        let cache = toy_cache();
+        let mut m = RetrievalModel::new(ModelConfig::default(), Device::Cpu);
+        let (bb, rrt, head) = (
+            snapshot(&m, "backbone."),
+            snapshot(&m, "matcher."),
+            snapshot(&m, "remap."),
+        );
+        let o = GlobalOptions {
+            epochs: 30,
+            instances_per_batch: 6,
+            lr: 1e-2,
+            seed: 0,
+        };
+        let hist = train_global(&mut m, &cache, &o, |_, _| {}).unwrap();
+        assert!(
+            hist[hist.len() - 1] < 0.5 * hist[0],
+            "contrastive loss {:?}",
+            hist
+        );
+        assert!(changed(&head, &m), "remap did not train");
+        assert!(
+            !changed(&bb, &m) && !changed(&rrt, &m),
+            "frozen parts moved"
+        );
+        // Descriptors are unit vectors.
+        let g = global_descriptors(&m, &cache);
+        let n = g.norm_scalaropt_dim(2.0, [1i64].as_slice(), false);
+        assert!((n - 1.0).abs().max().double_value(&[]) < 1e-5);
+    }
+
+    #[test]
+    fn rrt_trains_with_the_epipolar_loss() {
+        let cache = toy_cache();
+        let mut m = RetrievalModel::new(
+            ModelConfig {
+                rrt: epirank_model::rrt::RrtConfig {
+                    layers: 2,
+                    ff: 128,
+                    ..Default::default()
+                },
+                ..ModelConfig::default()
+            },
+            Device::Cpu,
+        );
+        let global = global_descriptors(&m, &cache);
+        let (bb, head) = (snapshot(&m, "backbone."), snapshot(&m, "remap."));
+        let o = RerankOptions {
+            epochs: 8,
+            batch: 18,
+            lr: 1e-3,
+            seed: 0,
+            hard_negative_k: 5,
+            epi: EpiLoss::Epi,
+            lambda: 2e-4,
+        };
+        let hist = train_rerank(&mut m, &cache, &global, &o, |_, _, _| {}).unwrap();
+        let (first, last) = (hist[0], hist[hist.len() - 1]);
+        assert!(last.1 < first.1, "epipolar loss did not fall: {hist:?}");
+        assert!(
+            first.1 > 100.0,
+            "the epipolar term was not computed: {hist:?}"
+        );
+        assert!(!changed(&bb, &m), "the backbone moved");
+        // `remap.` also matches `remap_local.`, which trains; check the global head alone.
+        let now = m.vs.variables();
+        assert!(head
+            .iter()
+            .filter(|(k, _)| k.starts_with("remap."))
+            .all(|(k, t)| (t - &now[k]).abs().max().double_value(&[]) == 0.0));
+        // Reranking and agreement run, and agreement is a fraction.
+        let (g, r) = evaluate_reranking(&m, &cache, &global, 4, &[1, 10]).unwrap();
+        assert_eq!((g.n_queries, r.n_queries), (18, 18));
+        let (a, c) = attention_agreement(&m, &cache, 10, 0).unwrap().unwrap();
+        assert!((0.0..=1.0).contains(&a) && c > 0.0 && c < 1.0);
+    }
+}
