@@ -103,3 +103,75 @@ fn extract_resume_and_refuse() {
     ]);
     assert!(table.contains("| all"), "{table}");
 }
+
+#[test]
+fn extract_with_a_torchvision_resnet50() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("synth");
+    ok(&[
+        "synth",
+        "--out",
+        s(&root),
+        "--categories",
+        "1",
+        "--instances-per-category",
+        "2",
+        "--frames",
+        "10",
+        "--size",
+        "64",
+    ]);
+    let ret = tmp.path().join("ret");
+    ok(&[
+        "dataset",
+        "co3d-retrieve",
+        "--co3d-root",
+        s(&root),
+        "--out",
+        s(&ret),
+    ]);
+    // Random weights with torchvision's names stand in for resnet50-0676ba61.pth.
+    let w = tmp.path().join("resnet50.safetensors");
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let _net = epirank_model::backbone::Backbone::new(
+        vs.root(),
+        epirank_model::backbone::BackboneKind::ResNet50,
+    );
+    epirank_model::weights::save_atomic(&vs, &w).unwrap();
+    let st = tmp.path().join("r50.safetensors");
+    let model = format!("resnet50:{}", s(&w));
+    let text = ok(&[
+        "extract",
+        "--manifest",
+        s(&ret.join("test.jsonl")),
+        "--model",
+        &model,
+        "--out",
+        s(&st),
+        "--size",
+        "64",
+        "--device",
+        "cpu",
+    ]);
+    assert!(text.contains("extracted 5 images"), "{text}");
+    let g = read_global(&st).unwrap();
+    assert_eq!(g.dim, 2048);
+    assert!(read_meta(&st)
+        .unwrap()
+        .model_hash
+        .starts_with("pretrained-resnet50-"));
+    // A missing weights file is an error naming it.
+    let err = run(&[
+        "extract",
+        "--manifest",
+        s(&ret.join("test.jsonl")),
+        "--model",
+        "resnet50:/nonexistent.safetensors",
+        "--out",
+        s(&tmp.path().join("x.safetensors")),
+        "--device",
+        "cpu",
+    ]);
+    assert!(!err.status.success());
+    assert!(String::from_utf8_lossy(&err.stderr).contains("/nonexistent.safetensors"));
+}

@@ -3,8 +3,10 @@
 //!
 //! `--model pretrained` is the frozen ImageNet baseline of Table 1 on the
 //! shipped EfficientNet-Lite0: the backbone map is the local tokens, its
-//! average-pooled, L2-normalised map the global descriptor. `--model CKPT`
-//! uses a trained checkpoint's heads (`remap`, `remap_local`).
+//! average-pooled, L2-normalised map the global descriptor;
+//! `--model resnet50:WEIGHTS` is the same with the paper's ResNet-50 from a
+//! user-supplied torchvision checkpoint. `--model CKPT` uses a trained
+//! checkpoint's heads (`remap`, `remap_local`).
 //!
 //! Extraction is batched, shows progress, and resumes: finished chunks are
 //! kept in `<out>.partial/` and a re-run with the same manifest and model
@@ -39,7 +41,9 @@ pub struct ExtractArgs {
     /// Manifest (JSONL) of the images.
     #[arg(long)]
     pub manifest: PathBuf,
-    /// `pretrained` (ImageNet EfficientNet-Lite0) or a checkpoint path.
+    /// `pretrained` (ImageNet EfficientNet-Lite0), `resnet50:WEIGHTS` (a
+    /// torchvision ResNet-50 state_dict converted with
+    /// scripts/convert_state_dict.py), or a checkpoint path.
     #[arg(long, default_value = "pretrained")]
     pub model: String,
     /// Output store (safetensors; its sidecar is <out>.json).
@@ -118,6 +122,21 @@ impl Extractor {
                 BackboneKind::ResNet50 => "layer4".into(),
             };
             let model_hash = format!("pretrained-lite0-{tap}-{}", &sha256_file(&w)?[..16]);
+            Ok(Self {
+                model,
+                pretrained: true,
+                model_hash,
+            })
+        } else if let Some(w) = spec.strip_prefix("resnet50:") {
+            let w = PathBuf::from(w);
+            let config = ModelConfig {
+                backbone: BackboneKind::ResNet50,
+                image_size: size,
+                ..ModelConfig::default()
+            };
+            let mut model = RetrievalModel::new(config, device);
+            model.load_backbone(&w)?;
+            let model_hash = format!("pretrained-resnet50-{}", &sha256_file(&w)?[..16]);
             Ok(Self {
                 model,
                 pretrained: true,
