@@ -23,6 +23,13 @@
 //! difficulty's probability, a copy of instance `i − 4` (same split) with
 //! one decal or one pattern colour changed; `synth.json` lists them.
 //!
+//! **Scenes**: at `medium` and `hard` each sequence's surroundings (backdrop,
+//! ground, clutter) come from a small per-category pool
+//! ([`DifficultyParams::scenes_per_category`]), so that the background does
+//! not identify the instance; lighting is each sequence's own, and a
+//! near-duplicate is filmed in its source's scene. At `easy`, as in CO3D,
+//! every sequence has its own scene.
+//!
 //! Generation writes into `DIR.partial` and renames it to `DIR` when every
 //! category is done; an interrupted run resumes category by category.
 //! Everything is seeded from `--seed` through ChaCha8 streams keyed by
@@ -53,7 +60,9 @@ use crate::error::{DataError, Result};
 use crate::ply::encode_ply;
 
 /// Version of the on-disk output; bump when files change meaning.
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: retuned difficulty presets (pooled scenes, per-sequence lighting), so
+/// an output of version 1 is not taken for one of the same parameters.
+pub const FORMAT_VERSION: u32 = 2;
 /// Name of the format, recorded in `synth.json`.
 pub const FORMAT_NAME: &str = "epirank-synth-co3dv2";
 /// File at the dataset root recording how it was generated.
@@ -101,6 +110,12 @@ pub struct DifficultyParams {
     pub decals: (usize, usize),
     /// Typical decal half size, scene units (objects are ≈ 1 unit tall).
     pub decal_half_size: f32,
+    /// Surroundings (backdrop, ground, clutter) each category's sequences
+    /// draw theirs from; 0: every sequence has its own. In CO3D every video
+    /// has its own scene, a strong cue of the instance in full images; a
+    /// small pool makes retrieval depend on the object. Lighting stays per
+    /// sequence, and a near-duplicate shares its source's scene.
+    pub scenes_per_category: usize,
 }
 
 impl Difficulty {
@@ -114,22 +129,25 @@ impl Difficulty {
                 backdrop_patches: 6,
                 decals: (1, 2),
                 decal_half_size: 0.09,
+                scenes_per_category: 0,
             },
             Difficulty::Medium => DifficultyParams {
-                near_duplicate_fraction: 0.2,
+                near_duplicate_fraction: 0.3,
                 clutter_objects: 8,
                 ground_patches: 6,
                 backdrop_patches: 12,
                 decals: (2, 3),
-                decal_half_size: 0.065,
+                decal_half_size: 0.055,
+                scenes_per_category: 4,
             },
             Difficulty::Hard => DifficultyParams {
-                near_duplicate_fraction: 0.35,
+                near_duplicate_fraction: 0.45,
                 clutter_objects: 14,
                 ground_patches: 10,
                 backdrop_patches: 20,
                 decals: (3, 4),
                 decal_half_size: 0.045,
+                scenes_per_category: 2,
             },
         }
     }
@@ -257,6 +275,8 @@ enum Stream {
     Scene = 7,
     Points = 8,
     Frame = 9,
+    SceneChoice = 10,
+    Light = 11,
 }
 
 /// SplitMix64 finaliser.
@@ -300,6 +320,19 @@ pub fn near_duplicate_source(
     stream(params.seed, category, instance, 0, Stream::NearDuplicate)
         .gen_bool(p)
         .then(|| instance - NEAR_DUPLICATE_STRIDE)
+}
+
+/// Key of the scene stream of `instance`: the instance itself, or an index
+/// into its category's pool of scenes (inherited by a near-duplicate).
+fn scene_key(params: &SynthParams, category: usize, instance: usize) -> usize {
+    let pool = params.difficulty.params().scenes_per_category;
+    if pool == 0 {
+        return instance;
+    }
+    if let Some(source) = near_duplicate_source(params, category, instance) {
+        return scene_key(params, category, source);
+    }
+    stream(params.seed, category, instance, 0, Stream::SceneChoice).gen_range(0..pool)
 }
 
 /// The parts of an instance, object coordinates (recursing into the source
@@ -356,7 +389,14 @@ fn build_sequence(params: &SynthParams, category: usize, instance: usize) -> Seq
         &object,
         reach,
         &params.difficulty.params(),
-        &mut stream(params.seed, category, instance, 0, Stream::Scene),
+        &mut stream(
+            params.seed,
+            category,
+            scene_key(params, category, instance),
+            0,
+            Stream::Scene,
+        ),
+        &mut stream(params.seed, category, instance, 0, Stream::Light),
     );
     let points = scene::sample_object_points(
         &object,
@@ -717,4 +757,50 @@ fn generate_category(
         &co3d::to_jgz(&frames).map_err(|e| DataError::io(&frame_path, e))?,
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_get_harder_in_order() {
+        let [e, m, h] =
+            [Difficulty::Easy, Difficulty::Medium, Difficulty::Hard].map(|d| d.params());
+        assert!(e.near_duplicate_fraction < m.near_duplicate_fraction);
+        assert!(m.near_duplicate_fraction < h.near_duplicate_fraction);
+        assert!(e.decal_half_size > m.decal_half_size && m.decal_half_size > h.decal_half_size);
+        // Fewer shared scenes is harder; 0 means one scene per sequence.
+        assert_eq!(e.scenes_per_category, 0);
+        assert!(m.scenes_per_category > h.scenes_per_category && h.scenes_per_category > 0);
+    }
+
+    #[test]
+    fn scenes_come_from_the_pool_and_near_duplicates_share_their_source_scene() {
+        for difficulty in [Difficulty::Easy, Difficulty::Medium, Difficulty::Hard] {
+            let params = SynthParams {
+                difficulty,
+                ..SynthParams::default()
+            };
+            let pool = difficulty.params().scenes_per_category;
+            let mut near_duplicates = 0;
+            for c in 0..params.categories {
+                for i in 0..params.instances_per_category {
+                    let key = scene_key(&params, c, i);
+                    if pool == 0 {
+                        assert_eq!(key, i);
+                    } else {
+                        assert!(key < pool);
+                    }
+                    if let Some(s) = near_duplicate_source(&params, c, i) {
+                        near_duplicates += 1;
+                        if pool > 0 {
+                            assert_eq!(key, scene_key(&params, c, s));
+                        }
+                    }
+                }
+            }
+            assert!(near_duplicates > 0, "{difficulty:?}");
+        }
+    }
 }

@@ -241,12 +241,16 @@ fn muted(rng: &mut impl Rng) -> Rgb {
 }
 
 /// Builds the scene of a sequence around `object`, keeping clutter out of
-/// the ball of radius `camera_reach` around the object centre.
+/// the ball of radius `camera_reach` around the object centre. `rng`
+/// draws the surroundings (backdrop, ground, clutter), which sequences of a
+/// category may share (see [`DifficultyParams::scenes_per_category`]);
+/// `light_rng` draws the lighting, which is the sequence's own.
 pub fn build_scene(
     object: &PlacedObject,
     camera_reach: f32,
     difficulty: &DifficultyParams,
     rng: &mut impl Rng,
+    light_rng: &mut impl Rng,
 ) -> Scene {
     let mut scene = Scene {
         vertices: Vec::new(),
@@ -261,7 +265,7 @@ pub fn build_scene(
         },
         light_dir: V3::z(),
         light_colour: [1.0; 3],
-        ambient: rng.gen_range(0.3..0.45),
+        ambient: light_rng.gen_range(0.3..0.45),
         fog_colour: [0.0; 3],
         fog_distance: FOG_DISTANCE,
     };
@@ -269,14 +273,14 @@ pub fn build_scene(
         add_mesh(&mut scene, &part.mesh, part.material.clone());
     }
     scene.n_object_triangles = scene.triangles.len();
-    let light_el = rng.gen_range(0.5..1.2f32);
-    let light_az = rng.gen_range(0.0..TAU);
+    let light_el = light_rng.gen_range(0.5..1.2f32);
+    let light_az = light_rng.gen_range(0.0..TAU);
     scene.light_dir = V3::new(
         light_el.cos() * light_az.cos(),
         light_el.cos() * light_az.sin(),
         light_el.sin(),
     );
-    let tint = rng.gen_range(-0.08..0.08f32);
+    let tint = light_rng.gen_range(-0.08..0.08f32);
     scene.light_colour = [1.0 + tint, 1.0, 1.0 - tint];
     scene.fog_colour = scene.backdrop.horizon;
 
