@@ -40,8 +40,11 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 60)]
     global_epochs: usize,
     /// Epochs of each RRT (the same for every RRT row).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 12)]
     rrt_epochs: usize,
+    /// Learning rate of the RRT (Adam).
+    #[arg(long, default_value_t = 3e-4)]
+    rrt_lr: f64,
     /// Candidates reranked per query.
     #[arg(long, default_value_t = 20)]
     k: usize,
@@ -237,7 +240,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             let o = RerankOptions {
                 epochs: args.rrt_epochs,
                 batch: 32,
-                lr: 1e-4,
+                lr: args.rrt_lr,
                 seed: args.seed,
                 hard_negative_k: 100,
                 epi,
