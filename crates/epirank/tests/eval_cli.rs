@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{ok, run, s};
+use common::{ok, run, s, tiny_retrieve};
 
 use std::path::{Path, PathBuf};
 
@@ -12,29 +12,7 @@ use epirank_retrieval::store::{write_store, StoreMeta, STORE_FORMAT, STORE_VERSI
 
 /// A tiny synth dataset and its CO3D-Retrieve manifests.
 fn dataset(dir: &Path) -> PathBuf {
-    let root = dir.join("synth");
-    ok(&[
-        "synth",
-        "--out",
-        s(&root),
-        "--categories",
-        "2",
-        "--instances-per-category",
-        "4",
-        "--frames",
-        "15",
-        "--size",
-        "48",
-    ]);
-    let out = dir.join("retrieve");
-    let text = ok(&[
-        "dataset",
-        "co3d-retrieve",
-        "--co3d-root",
-        s(&root),
-        "--out",
-        s(&out),
-    ]);
+    let (out, text) = tiny_retrieve(dir, 2, 4, 15, 48);
     assert!(
         text.contains("CO3D-Retrieve: 40 images of 8 object instances"),
         "{text}"

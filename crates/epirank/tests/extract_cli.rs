@@ -3,35 +3,13 @@
 
 mod common;
 
-use common::{ok, run, s};
+use common::{ok, run, s, tiny_retrieve};
 use epirank_retrieval::store::{read_global, read_meta};
 
 #[test]
 fn extract_resume_and_refuse() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("synth");
-    ok(&[
-        "synth",
-        "--out",
-        s(&root),
-        "--categories",
-        "2",
-        "--instances-per-category",
-        "4",
-        "--frames",
-        "15",
-        "--size",
-        "64",
-    ]);
-    let ret = tmp.path().join("ret");
-    ok(&[
-        "dataset",
-        "co3d-retrieve",
-        "--co3d-root",
-        s(&root),
-        "--out",
-        s(&ret),
-    ]);
+    let (ret, _) = tiny_retrieve(tmp.path(), 2, 4, 15, 64);
     let test = ret.join("test.jsonl");
     let common = [
         "--manifest",
@@ -107,29 +85,7 @@ fn extract_resume_and_refuse() {
 #[test]
 fn extract_with_a_torchvision_resnet50() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("synth");
-    ok(&[
-        "synth",
-        "--out",
-        s(&root),
-        "--categories",
-        "1",
-        "--instances-per-category",
-        "2",
-        "--frames",
-        "10",
-        "--size",
-        "64",
-    ]);
-    let ret = tmp.path().join("ret");
-    ok(&[
-        "dataset",
-        "co3d-retrieve",
-        "--co3d-root",
-        s(&root),
-        "--out",
-        s(&ret),
-    ]);
+    let (ret, _) = tiny_retrieve(tmp.path(), 1, 2, 10, 64);
     // Random weights with torchvision's names stand in for resnet50-0676ba61.pth.
     let w = tmp.path().join("resnet50.safetensors");
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);

@@ -34,3 +34,46 @@ pub fn fails(args: &[&str]) -> String {
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("UTF-8 path")
 }
+
+/// Generates a tiny synthetic benchmark in `dir/synth` (`categories` ×
+/// `instances` sequences of `frames` square frames of `size` px) and builds
+/// its CO3D-Retrieve manifests in `dir/retrieve`; returns that directory
+/// and what the builder printed.
+pub fn tiny_retrieve(
+    dir: &Path,
+    categories: usize,
+    instances: usize,
+    frames: usize,
+    size: u32,
+) -> (std::path::PathBuf, String) {
+    let root = dir.join("synth");
+    let (c, i, f, z) = (
+        categories.to_string(),
+        instances.to_string(),
+        frames.to_string(),
+        size.to_string(),
+    );
+    ok(&[
+        "synth",
+        "--out",
+        s(&root),
+        "--categories",
+        &c,
+        "--instances-per-category",
+        &i,
+        "--frames",
+        &f,
+        "--size",
+        &z,
+    ]);
+    let ret = dir.join("retrieve");
+    let text = ok(&[
+        "dataset",
+        "co3d-retrieve",
+        "--co3d-root",
+        s(&root),
+        "--out",
+        s(&ret),
+    ]);
+    (ret, text)
+}
