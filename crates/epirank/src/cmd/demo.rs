@@ -14,13 +14,14 @@ use anyhow::{Context, Result};
 use clap::Args;
 use epirank_data::co3d_retrieve::{build_co3d_retrieve, Co3dRetrieveOptions};
 use epirank_data::manifest::Manifest;
-use epirank_data::synth::{self, Progress, SynthParams};
+use epirank_data::synth::{self, SynthParams};
 use epirank_model::model::{ModelConfig, RetrievalModel};
 use epirank_retrieval::Metrics;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 
 use crate::cmd::extract::{extract, lite0_weights, ExtractArgs};
+use crate::cmd::synth::Bar;
 use crate::device::DeviceOpts;
 use crate::output::{emit, write_atomic};
 use crate::train::*;
@@ -56,17 +57,6 @@ pub struct DemoArgs {
 }
 
 const KS: [usize; 3] = [1, 10, 50];
-
-struct Bar(ProgressBar);
-
-impl Progress for Bar {
-    fn start(&self, total: u64) {
-        self.0.set_length(total);
-    }
-    fn advance(&self, n: u64) {
-        self.0.inc(n);
-    }
-}
 
 fn row(method: &str, seed: u64, m: &Metrics, agreement: Option<(f64, f64)>, wall: f64) -> Value {
     let mut r = crate::cmd::eval::metrics_json(m);

@@ -102,7 +102,7 @@ enum SynthCommand {
 }
 
 /// An indicatif progress bar over frames.
-struct Bar(ProgressBar);
+pub struct Bar(pub ProgressBar);
 
 impl Progress for Bar {
     fn start(&self, total: u64) {
