@@ -37,6 +37,7 @@ use serde::Serialize;
 
 use crate::co3d::{list_categories, read_frame_annotations, FrameAnnotation};
 use crate::error::{DataError, Result};
+use crate::fsutil::write_atomic;
 use crate::manifest::{
     count, dataset_info_json, to_jsonl, ManifestRecord, SplitCounts, DATASET_INFO,
 };
@@ -318,11 +319,4 @@ pub(crate) fn fnv1a(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
         (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
     })
-}
-
-/// Writes a file atomically (temporary file + rename).
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| DataError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
 }

@@ -6,6 +6,7 @@ pub mod co3d;
 pub mod co3d_retrieve;
 pub mod error;
 pub mod folder;
+pub mod fsutil;
 pub mod manifest;
 pub mod pairs;
 pub mod pipeline;

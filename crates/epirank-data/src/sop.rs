@@ -119,9 +119,9 @@ pub fn build_sop(root: &Path, out: &Path, check_files: bool) -> Result<SopSummar
     }
     let root_abs = std::fs::canonicalize(root).map_err(|e| DataError::io(root, e))?;
     std::fs::create_dir_all(out).map_err(|e| DataError::io(out, e))?;
-    crate::co3d_retrieve::write_atomic(&out.join("train.jsonl"), to_jsonl(&splits[0]).as_bytes())?;
-    crate::co3d_retrieve::write_atomic(&out.join("test.jsonl"), to_jsonl(&splits[1]).as_bytes())?;
-    crate::co3d_retrieve::write_atomic(
+    crate::fsutil::write_atomic(&out.join("train.jsonl"), to_jsonl(&splits[0]).as_bytes())?;
+    crate::fsutil::write_atomic(&out.join("test.jsonl"), to_jsonl(&splits[1]).as_bytes())?;
+    crate::fsutil::write_atomic(
         &out.join(DATASET_INFO),
         dataset_info_json(&root_abs).as_bytes(),
     )?;

@@ -29,7 +29,7 @@ use sha2::{Digest, Sha256};
 use tch::{Device, Kind, Tensor};
 
 use crate::device::DeviceOpts;
-use crate::output::emit;
+use crate::output::{emit, write_atomic};
 
 /// Images per resumable chunk (default of the hidden `--chunk`).
 const CHUNK: usize = 256;
@@ -265,7 +265,10 @@ pub fn extract(args: &ExtractArgs) -> Result<PathBuf> {
     } else {
         std::fs::create_dir_all(&partial)
             .with_context(|| format!("creating {}", partial.display()))?;
-        std::fs::write(&pmeta_path, serde_json::to_string_pretty(&pmeta)?)?;
+        write_atomic(
+            &pmeta_path,
+            serde_json::to_string_pretty(&pmeta)?.as_bytes(),
+        )?;
     }
     if args.chunk == 0 || args.batch == 0 {
         bail!("--chunk and --batch must be positive");
