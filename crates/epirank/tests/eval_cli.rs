@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{ok, run, s, tiny_retrieve};
+use common::{fails, ok, s, tiny_retrieve};
 
 use std::path::{Path, PathBuf};
 
@@ -68,7 +68,7 @@ fn rankings_and_stores_evaluate_to_the_expected_metrics() {
         assert_eq!(v[k], 100.0, "{k}: {v}");
     }
     // Refuses to overwrite without --force.
-    let again = run(&[
+    let again = fails(&[
         "eval",
         "--manifest",
         s(&test),
@@ -77,7 +77,7 @@ fn rankings_and_stores_evaluate_to_the_expected_metrics() {
         "--out",
         s(&e1),
     ]);
-    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--force"));
+    assert!(again.contains("--force"), "{again}");
 
     // A partial, adversarial ranking: every query lists only negatives;
     // positives then follow in manifest order. Each instance has 5 views, so
@@ -150,7 +150,7 @@ fn rankings_and_stores_evaluate_to_the_expected_metrics() {
     assert_eq!(metrics(&e3)["mAP"], 100.0);
     // A store made from another manifest is refused, saying so.
     write_store(&st, &global, None, &meta("0123")).unwrap();
-    let bad = run(&[
+    let err = fails(&[
         "eval",
         "--manifest",
         s(&test),
@@ -159,11 +159,7 @@ fn rankings_and_stores_evaluate_to_the_expected_metrics() {
         "--out",
         s(&tmp.path().join("e4")),
     ]);
-    let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(
-        !bad.status.success() && err.contains("was made from manifest 0123"),
-        "{err}"
-    );
+    assert!(err.contains("was made from manifest 0123"), "{err}");
 }
 
 #[test]
@@ -189,7 +185,7 @@ fn bad_ranking_files_name_the_line() {
         ),
     ] {
         std::fs::write(&rk, text).unwrap();
-        let o = run(&[
+        let err = fails(&[
             "eval",
             "--manifest",
             s(&test),
@@ -198,11 +194,7 @@ fn bad_ranking_files_name_the_line() {
             "--out",
             s(&tmp.path().join("x")),
         ]);
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert!(
-            !o.status.success() && err.contains(needle),
-            "expected {needle:?} in {err}"
-        );
+        assert!(err.contains(needle), "expected {needle:?} in {err}");
     }
     // A manifest with two splits needs --split.
     let both = tmp.path().join("both.jsonl");
@@ -210,7 +202,7 @@ fn bad_ranking_files_name_the_line() {
         + &std::fs::read_to_string(&test).unwrap();
     std::fs::write(&both, text).unwrap();
     std::fs::copy(out.join("dataset.json"), tmp.path().join("dataset.json")).unwrap();
-    let o = run(&[
+    let err = fails(&[
         "eval",
         "--manifest",
         s(&both),
@@ -219,5 +211,5 @@ fn bad_ranking_files_name_the_line() {
         "--out",
         s(&tmp.path().join("y")),
     ]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("pass --split"));
+    assert!(err.contains("pass --split"), "{err}");
 }

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{ok, run, s, tiny_retrieve};
+use common::{fails, ok, s, tiny_retrieve};
 use epirank_retrieval::store::{read_global, read_meta};
 
 #[test]
@@ -61,12 +61,8 @@ fn extract_resume_and_refuse() {
 
     // Same settings again: reported as done. Another model (masked input): refused.
     assert!(ok(&[&["extract", "--out", s(&a)], &common[..]].concat()).contains("already extracted"));
-    let out = run(&[&["extract", "--out", s(&a), "--masked"], &common[..]].concat());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("was made by model"),
-        "{err}"
-    );
+    let err = fails(&[&["extract", "--out", s(&a), "--masked"], &common[..]].concat());
+    assert!(err.contains("was made by model"), "{err}");
 
     // The store evaluates.
     let ev = tmp.path().join("ev");
@@ -117,7 +113,7 @@ fn extract_with_a_torchvision_resnet50() {
         .model_hash
         .starts_with("pretrained-resnet50-"));
     // A missing weights file is an error naming it.
-    let err = run(&[
+    let err = fails(&[
         "extract",
         "--manifest",
         s(&ret.join("test.jsonl")),
@@ -128,6 +124,5 @@ fn extract_with_a_torchvision_resnet50() {
         "--device",
         "cpu",
     ]);
-    assert!(!err.status.success());
-    assert!(String::from_utf8_lossy(&err.stderr).contains("/nonexistent.safetensors"));
+    assert!(err.contains("/nonexistent.safetensors"), "{err}");
 }

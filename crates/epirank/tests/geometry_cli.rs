@@ -1,19 +1,15 @@
 //! End-to-end tests of `epirank geometry` on the shipped example pair and
 //! on malformed inputs.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
+mod common;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_epirank"))
-}
+use std::path::PathBuf;
+use std::process::Output;
+
+use common::{fails, run};
 
 fn example_pair() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples/pair.json")
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("run epirank")
 }
 
 fn stdout_json(out: &Output) -> serde_json::Value {
@@ -104,9 +100,7 @@ fn guide_json_and_png() {
 }
 
 fn fails_with(args: &[&str], needle: &str) {
-    let out = run(args);
-    assert!(!out.status.success(), "{args:?} succeeded");
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails(args);
     assert!(
         err.contains(needle),
         "{args:?}: expected {needle:?} in {err:?}"

@@ -1,8 +1,10 @@
 //! `epirank model rrt-forward` against the PyTorch parity fixture.
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
 
+use std::path::PathBuf;
+
+use common::{fails, ok, s};
 use tch::Tensor;
 
 #[test]
@@ -22,23 +24,20 @@ fn rrt_forward_matches_the_pytorch_fixture() {
     )
     .unwrap();
     let y = dir.path().join("y.safetensors");
-    let out = Command::new(env!("CARGO_BIN_EXE_epirank"))
-        .args(["model", "rrt-forward", "--device", "cpu", "--weights"])
-        .arg(&fx)
-        .arg("--input")
-        .arg(&x)
-        .arg("--out")
-        .arg(&y)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(
-        String::from_utf8_lossy(&out.stdout).contains("RRT (3 layers, FF 256, 4 heads) on 2 pairs")
-    );
+    let args = [
+        "model",
+        "rrt-forward",
+        "--device",
+        "cpu",
+        "--weights",
+        s(&fx),
+        "--input",
+        s(&x),
+        "--out",
+        s(&y),
+    ];
+    let stdout = ok(&args);
+    assert!(stdout.contains("RRT (3 layers, FF 256, 4 heads) on 2 pairs"));
     let got: std::collections::BTreeMap<String, Tensor> =
         Tensor::read_safetensors(&y).unwrap().into_iter().collect();
     for (name, want) in [
@@ -61,18 +60,6 @@ fn rrt_forward_matches_the_pytorch_fixture() {
         &x,
     )
     .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_epirank"))
-        .args(["model", "rrt-forward", "--device", "cpu", "--weights"])
-        .arg(&fx)
-        .arg("--input")
-        .arg(&x)
-        .arg("--out")
-        .arg(&y)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("[2, 64, 7, 7]"),
-        "{err}"
-    );
+    let err = fails(&args);
+    assert!(err.contains("[2, 64, 7, 7]"), "{err}");
 }
