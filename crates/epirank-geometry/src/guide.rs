@@ -123,7 +123,8 @@ impl FeatureGrid {
 }
 
 /// How a cell pair is judged to lie on an epipolar line (module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum GuideRule {
     /// Exact: some point of the source cell has a line through the target cell.
     #[default]

@@ -5,10 +5,17 @@
 
 mod cmd;
 mod device;
+mod optim;
 mod output;
+mod run;
 mod train;
 
 use clap::{Parser, Subcommand};
+
+/// Tests that seed libtorch's global generator hold this lock, so parallel
+/// tests cannot interleave their draws.
+#[cfg(test)]
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 #[derive(Parser)]
 #[command(
@@ -31,6 +38,10 @@ enum Command {
     Eval(cmd::eval::EvalArgs),
     /// The end-to-end demo: synth → frozen features → global head → RRT without/with the Epipolar Loss.
     Demo(cmd::demo::DemoArgs),
+    /// Train one stage (global head or RRT) in a resumable run folder, then evaluate it.
+    Train(cmd::train::TrainArgs),
+    /// Train and evaluate the rows of the paper's Table 1.
+    Experiment(cmd::experiment::ExperimentArgs),
     /// Extract global (and local) descriptors of a manifest's images into a store.
     Extract(cmd::extract::ExtractArgs),
     /// Model inspection: run the RRT on given tokens (parity checks).
@@ -46,6 +57,8 @@ fn main() {
         Command::Dataset(args) => cmd::dataset::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Demo(args) => cmd::demo::run(args),
+        Command::Experiment(args) => cmd::experiment::run(args),
+        Command::Train(args) => cmd::train::run(args),
         Command::Extract(args) => cmd::extract::run(args),
         Command::Model(args) => cmd::model::run(args),
         Command::Synth(args) => cmd::synth::run(args),

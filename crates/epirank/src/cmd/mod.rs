@@ -3,7 +3,9 @@
 pub mod dataset;
 pub mod demo;
 pub mod eval;
+pub mod experiment;
 pub mod extract;
 pub mod geometry;
 pub mod model;
 pub mod synth;
+pub mod train;

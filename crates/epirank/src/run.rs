@@ -1,0 +1,570 @@
+//! Run hygiene of every training command (issue "Training", item 6).
+//!
+//! A run folder holds
+//! - `config.json`: the full configuration including the seed; re-running
+//!   on the folder with a different configuration is refused;
+//! - `log.jsonl`: one line per finished epoch (loss terms, lr, steps, time);
+//! - `ckpt/epoch-NNNN.safetensors`: the trainable variables (`model.*`)
+//!   and the optimiser state (`optim.*`) after each epoch, written
+//!   atomically (the frozen variables are those of the initial model, which
+//!   the config names); `state.json` names the last complete one and is
+//!   written last, so an interruption at any point leaves a consistent run;
+//!   the last two are kept;
+//! - `model.safetensors` (+ sidecar): the final model, once finished.
+//!
+//! Re-running on the folder resumes exactly: model, optimiser state and
+//! step count come from the last checkpoint, and every epoch's random
+//! numbers come from a generator seeded by `(seed, epoch)`, so a resumed run
+//! equals an uninterrupted one bit for bit. A non-finite loss stops the run
+//! with a message; the last good checkpoint stays.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use epirank_model::model::RetrievalModel;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use tch::Tensor;
+
+use crate::optim::{OptimSpec, Optimizer};
+use crate::output::write_atomic;
+
+/// The random generator of one epoch: a pure function of `(seed, epoch)`.
+pub fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(epoch as u64 + 1);
+    r
+}
+
+/// A run folder (module docs).
+pub struct RunDir {
+    pub dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct State {
+    epochs_done: usize,
+    checkpoint: String,
+    finished: bool,
+}
+
+impl RunDir {
+    /// Opens `dir` for a run with `config`: creates it and writes
+    /// `config.json`, or checks that an existing run has the same config.
+    pub fn open(dir: &Path, config: &Value) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join("config.json");
+        if path.is_file() {
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let old: Value = serde_json::from_str(&text)
+                .with_context(|| format!("{}: malformed JSON", path.display()))?;
+            if &old != config {
+                let diff = diff_keys(&old, config);
+                bail!(
+                    "{} was started with another configuration (differs in: {}); use another --out or delete the folder",
+                    dir.display(),
+                    diff.join(", ")
+                );
+            }
+        } else {
+            write_atomic(
+                &path,
+                (serde_json::to_string_pretty(config)? + "\n").as_bytes(),
+            )?;
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    /// The final model of a finished run.
+    pub fn model_path(&self) -> PathBuf {
+        Self::model_path_of(&self.dir)
+    }
+
+    /// The final model of the run in `dir`.
+    pub fn model_path_of(dir: &Path) -> PathBuf {
+        dir.join("model.safetensors")
+    }
+
+    /// Whether the run has finished (its final model exists).
+    pub fn finished(&self) -> bool {
+        self.read_state().ok().flatten().is_some_and(|s| s.finished) && self.model_path().is_file()
+    }
+
+    fn read_state(&self) -> Result<Option<State>> {
+        let p = self.dir.join("state.json");
+        if !p.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&p)?;
+        Ok(Some(serde_json::from_str(&text).with_context(|| {
+            format!("{}: malformed; delete the run folder", p.display())
+        })?))
+    }
+
+    fn write_state(&self, s: &State) -> Result<()> {
+        write_atomic(
+            &self.dir.join("state.json"),
+            (serde_json::to_string_pretty(s)? + "\n").as_bytes(),
+        )
+    }
+
+    fn ckpt(&self, epoch: usize) -> PathBuf {
+        self.dir
+            .join("ckpt")
+            .join(format!("epoch-{epoch:04}.safetensors"))
+    }
+
+    /// Log records of finished epochs.
+    pub fn log(&self) -> Result<Vec<Value>> {
+        let p = self.dir.join("log.jsonl");
+        if !p.is_file() {
+            return Ok(Vec::new());
+        }
+        std::fs::read_to_string(&p)?
+            .lines()
+            .enumerate()
+            .map(|(i, l)| {
+                serde_json::from_str(l)
+                    .with_context(|| format!("{} line {}: malformed", p.display(), i + 1))
+            })
+            .collect()
+    }
+
+    /// Keeps the log records of the first `epochs` epochs only (the rest
+    /// belong to epochs whose checkpoint never completed).
+    fn truncate_log(&self, epochs: usize) -> Result<()> {
+        let keep: Vec<String> = self
+            .log()?
+            .into_iter()
+            .filter(|r| r["epoch"].as_u64().is_some_and(|e| (e as usize) < epochs))
+            .map(|r| r.to_string())
+            .collect();
+        let mut text = keep.join("\n");
+        if !text.is_empty() {
+            text.push('\n');
+        }
+        write_atomic(&self.dir.join("log.jsonl"), text.as_bytes())
+    }
+
+    fn append_log(&self, rec: &Value) -> Result<()> {
+        let p = self.dir.join("log.jsonl");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&p)
+            .with_context(|| format!("opening {}", p.display()))?;
+        writeln!(f, "{rec}")?;
+        f.sync_data()?;
+        Ok(())
+    }
+}
+
+fn rel(dir: &Path, p: &Path) -> String {
+    p.strip_prefix(dir).unwrap_or(p).display().to_string()
+}
+
+/// Keys of two JSON objects whose values differ (for the refusal message).
+fn diff_keys(a: &Value, b: &Value) -> Vec<String> {
+    match (a.as_object(), b.as_object()) {
+        (Some(x), Some(y)) => {
+            let mut keys: Vec<String> = x
+                .keys()
+                .chain(y.keys())
+                .filter(|k| x.get(*k) != y.get(*k))
+                .cloned()
+                .collect();
+            keys.sort();
+            keys.dedup();
+            keys
+        }
+        _ => vec!["(whole file)".into()],
+    }
+}
+
+/// One step's loss: the tensor to minimise and named scalar terms to log.
+pub struct StepLoss {
+    pub loss: Tensor,
+    pub terms: Vec<(&'static str, f64)>,
+}
+
+/// What a training stage does each epoch and step.
+pub trait Task {
+    type Batch;
+    /// The epoch's batches, drawn from `rng`.
+    fn batches(&mut self, epoch: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Self::Batch>>;
+    /// The loss of one batch (randomness, e.g. augmentation, from `rng`).
+    fn loss(
+        &mut self,
+        model: &RetrievalModel,
+        batch: Self::Batch,
+        epoch: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<StepLoss>;
+    /// A rate that replaces the schedule's in `epoch` (two-stage schedules).
+    fn lr_override(&self, _epoch: usize) -> Option<f64> {
+        None
+    }
+}
+
+/// How long and what to train.
+#[derive(Debug, Clone, Serialize)]
+pub struct FitSpec {
+    pub epochs: usize,
+    pub seed: u64,
+    pub optim: OptimSpec,
+    /// Variable-name prefixes that train; everything else is frozen.
+    pub trainable: Vec<String>,
+    /// Stop (as an interruption would) after this many new epochs (tests).
+    #[serde(skip)]
+    pub stop_after: Option<usize>,
+}
+
+/// What [`fit`] did.
+#[derive(Debug)]
+#[cfg_attr(not(test), allow(dead_code))]
+pub struct FitOutcome {
+    /// Epochs that were already done when it started.
+    pub resumed_from: usize,
+    pub finished: bool,
+}
+
+/// Trains `model` on `task` in the run folder `run` (module docs). A
+/// finished run is loaded, not retrained. `label` prefixes the progress bar.
+pub fn fit<T: Task>(
+    run: &RunDir,
+    model: &mut RetrievalModel,
+    task: &mut T,
+    spec: &FitSpec,
+    label: &str,
+) -> Result<FitOutcome> {
+    let mut opt = Optimizer::new(&model.vs, &spec.trainable, spec.optim.clone())?;
+    let state = run.read_state()?;
+    let mut start = 0;
+    if let Some(st) = state.as_ref().filter(|s| s.epochs_done > 0) {
+        let ck = run.dir.join(&st.checkpoint);
+        let t = epirank_model::weights::read_tensors(&ck)
+            .with_context(|| format!("resuming from {}", ck.display()))?;
+        opt.load_checkpoint(&t)
+            .with_context(|| format!("resuming from {}", ck.display()))?;
+        start = st.epochs_done;
+        if st.finished && run.model_path().is_file() {
+            model.vs.unfreeze();
+            return Ok(FitOutcome {
+                resumed_from: start,
+                finished: true,
+            });
+        }
+        crate::output::emit(&format!(
+            "{label}: resuming {} after epoch {start}/{}\n",
+            run.dir.display(),
+            spec.epochs
+        ));
+    }
+    run.truncate_log(start)?;
+    let mut new_epochs = 0;
+    for epoch in start..spec.epochs {
+        if spec.stop_after == Some(new_epochs) {
+            model.vs.unfreeze();
+            return Ok(FitOutcome {
+                resumed_from: start,
+                finished: false,
+            });
+        }
+        let te = Instant::now();
+        let mut rng = epoch_rng(spec.seed, epoch);
+        tch::manual_seed((spec.seed as i64).wrapping_mul(1_000_003) + epoch as i64);
+        let batches = task.batches(epoch, &mut rng)?;
+        let bar = ProgressBar::new(batches.len() as u64).with_style(
+            ProgressStyle::with_template(
+                "{prefix} epoch {msg:.dim} [{bar:25}] step {pos}/{len} {wide_msg}",
+            )
+            .expect("template")
+            .progress_chars("=> "),
+        );
+        let bar = bar.with_prefix(format!("{label} {}/{}", epoch + 1, spec.epochs));
+        let mut sums: Vec<(&'static str, f64)> = Vec::new();
+        let mut steps = 0usize;
+        let mut lr = 0.0;
+        for batch in batches {
+            lr = task
+                .lr_override(epoch)
+                .unwrap_or_else(|| spec.optim.lr_at(epoch, opt.steps as usize));
+            let sl = task.loss(model, batch, epoch, &mut rng)?;
+            let v = sl.loss.double_value(&[]);
+            if !v.is_finite() || sl.terms.iter().any(|(_, t)| !t.is_finite()) {
+                bar.abandon();
+                let kept = match run.read_state()? {
+                    Some(s) => format!("the last good checkpoint is {}", s.checkpoint),
+                    None => "no epoch had finished, so there is no checkpoint".into(),
+                };
+                bail!(
+                    "{label}: non-finite loss at epoch {} step {} ({:?}); stopping — {kept}. Lower the learning rate or λ.",
+                    epoch + 1,
+                    steps + 1,
+                    sl.terms
+                );
+            }
+            opt.zero_grad();
+            sl.loss.backward();
+            opt.clip();
+            opt.step(lr);
+            if sums.is_empty() {
+                sums = sl.terms.iter().map(|(k, _)| (*k, 0.0)).collect();
+            }
+            for (s, (_, t)) in sums.iter_mut().zip(&sl.terms) {
+                s.1 += t;
+            }
+            steps += 1;
+            bar.inc(1);
+            let terms: Vec<String> = sl
+                .terms
+                .iter()
+                .map(|(k, t)| format!("{k} {t:.4}"))
+                .collect();
+            bar.set_message(format!("{} lr {lr:.2e}", terms.join(" ")));
+        }
+        bar.finish_and_clear();
+        let mut rec = json!({
+            "epoch": epoch,
+            "steps": steps,
+            "global_step": opt.steps,
+            "lr": lr,
+            "wall_s": te.elapsed().as_secs_f64(),
+        });
+        for (k, s) in &sums {
+            rec[*k] = json!(s / steps.max(1) as f64);
+        }
+        let ck = run.ckpt(epoch);
+        epirank_model::weights::write_named_atomic(&opt.checkpoint_tensors(), &ck)?;
+        run.append_log(&rec)?;
+        let finished = epoch + 1 == spec.epochs;
+        run.write_state(&State {
+            epochs_done: epoch + 1,
+            checkpoint: rel(&run.dir, &ck),
+            finished: false,
+        })?;
+        // Keep the last two checkpoints.
+        if epoch >= 2 {
+            std::fs::remove_file(run.ckpt(epoch - 2)).ok();
+        }
+        crate::output::emit(&format!(
+            "{label} epoch {}/{}: {} ({:.0} s)\n",
+            epoch + 1,
+            spec.epochs,
+            sums.iter()
+                .map(|(k, s)| format!("{k} {:.4}", s / steps.max(1) as f64))
+                .collect::<Vec<_>>()
+                .join(", "),
+            te.elapsed().as_secs_f64()
+        ));
+        if finished {
+            let log = run.log()?;
+            model.save(
+                &run.model_path(),
+                json!({"run": run.dir, "epochs": spec.epochs, "log": log}),
+            )?;
+            run.write_state(&State {
+                epochs_done: epoch + 1,
+                checkpoint: rel(&run.dir, &ck),
+                finished: true,
+            })?;
+        }
+        new_epochs += 1;
+    }
+    if new_epochs == 0 {
+        // Nothing left to train (0 epochs, or interrupted after the last
+        // checkpoint): the current model is the result.
+        model.save(
+            &run.model_path(),
+            json!({"run": run.dir, "epochs": spec.epochs, "log": run.log()?}),
+        )?;
+        run.write_state(&State {
+            epochs_done: start,
+            checkpoint: state.map(|s| s.checkpoint).unwrap_or_default(),
+            finished: true,
+        })?;
+    }
+    model.vs.unfreeze();
+    Ok(FitOutcome {
+        resumed_from: start,
+        finished: true,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optim::Rule;
+    use epirank_model::model::ModelConfig;
+    use tch::nn::Module;
+    use tch::{Device, Kind};
+
+    /// Regression of the global head on fixed random features; an optional
+    /// NaN at a chosen epoch.
+    struct Toy {
+        x: Tensor,
+        y: Tensor,
+        nan_at: Option<usize>,
+    }
+
+    impl Task for Toy {
+        type Batch = Vec<i64>;
+        fn batches(&mut self, _e: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Vec<i64>>> {
+            use rand::seq::SliceRandom;
+            let mut ix: Vec<i64> = (0..16).collect();
+            ix.shuffle(rng);
+            Ok(ix.chunks(4).map(|c| c.to_vec()).collect())
+        }
+        fn loss(
+            &mut self,
+            m: &RetrievalModel,
+            b: Vec<i64>,
+            epoch: usize,
+            _rng: &mut ChaCha8Rng,
+        ) -> Result<StepLoss> {
+            let ix = Tensor::from_slice(&b);
+            let d = m.remap.forward(&self.x.index_select(0, &ix));
+            let mut loss = (d - self.y.index_select(0, &ix))
+                .pow_tensor_scalar(2)
+                .mean(Kind::Float);
+            if self.nan_at == Some(epoch) {
+                loss = loss * f64::NAN;
+            }
+            let v = loss.double_value(&[]);
+            Ok(StepLoss {
+                loss,
+                terms: vec![("mse", v)],
+            })
+        }
+    }
+
+    fn toy(nan_at: Option<usize>) -> Toy {
+        tch::manual_seed(7);
+        Toy {
+            x: Tensor::randn([16, 320], (Kind::Float, Device::Cpu)),
+            y: Tensor::randn([16, 128], (Kind::Float, Device::Cpu)),
+            nan_at,
+        }
+    }
+
+    fn spec(epochs: usize, stop_after: Option<usize>) -> FitSpec {
+        FitSpec {
+            epochs,
+            seed: 3,
+            optim: OptimSpec {
+                rule: Rule::ADAM,
+                lr: 1e-3,
+                weight_decay: 0.0,
+                warmup_steps: 3,
+                decay_every: 2,
+                gamma: 0.5,
+                smooth_decay: false,
+                clip_norm: Some(1.0),
+            },
+            trainable: vec!["remap.".into()],
+            stop_after,
+        }
+    }
+
+    fn model() -> RetrievalModel {
+        tch::manual_seed(11);
+        RetrievalModel::new(ModelConfig::default(), Device::Cpu)
+    }
+
+    fn remap_w(m: &RetrievalModel) -> Tensor {
+        m.vs.variables()["remap.weight"].copy()
+    }
+
+    #[test]
+    fn resumed_run_equals_uninterrupted_run() {
+        let _g = crate::TORCH_RNG.lock();
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = json!({"what": "toy"});
+        // Uninterrupted.
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        let mut m = model();
+        fit(&RunDir::open(&a, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, None), "a").unwrap();
+        let straight = remap_w(&m);
+        // Interrupted after 2 epochs, then re-run on the same folder by a
+        // fresh process (a fresh model).
+        let mut m = model();
+        let o = fit(&RunDir::open(&b, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, Some(2)), "b")
+            .unwrap();
+        assert!(!o.finished);
+        assert!(!RunDir::open(&b, &cfg).unwrap().finished());
+        let mut m = model();
+        let o = fit(&RunDir::open(&b, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, None), "b")
+            .unwrap();
+        assert_eq!((o.resumed_from, o.finished), (2, true));
+        assert_eq!((remap_w(&m) - &straight).abs().max().double_value(&[]), 0.0);
+        // The log has one record per epoch, the same as the straight run's
+        // except for times.
+        let strip = |v: Vec<Value>| -> Vec<Value> {
+            v.into_iter()
+                .map(|mut r| {
+                    r.as_object_mut().unwrap().remove("wall_s");
+                    r
+                })
+                .collect()
+        };
+        let (la, lb) = (
+            strip(RunDir::open(&a, &cfg).unwrap().log().unwrap()),
+            strip(RunDir::open(&b, &cfg).unwrap().log().unwrap()),
+        );
+        assert_eq!(la.len(), 5);
+        assert_eq!(la, lb);
+        // A finished run is loaded, not retrained; the final model loads.
+        let mut m = model();
+        let o = fit(&RunDir::open(&b, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, None), "b")
+            .unwrap();
+        assert_eq!(o.resumed_from, 5);
+        assert_eq!((remap_w(&m) - &straight).abs().max().double_value(&[]), 0.0);
+        let fin = RetrievalModel::load(&b.join("model.safetensors"), Device::Cpu).unwrap();
+        assert_eq!((remap_w(&fin) - &straight).abs().max().double_value(&[]), 0.0);
+        // Old checkpoints are pruned to the last two.
+        assert_eq!(std::fs::read_dir(b.join("ckpt")).unwrap().count(), 2);
+    }
+
+    #[test]
+    fn other_config_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        RunDir::open(dir.path(), &json!({"lr": 1, "seed": 0})).unwrap();
+        let err = RunDir::open(dir.path(), &json!({"lr": 2, "seed": 0}))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("lr") && !err.contains("seed"), "{err}");
+    }
+
+    #[test]
+    fn nan_stops_and_keeps_the_last_good_checkpoint() {
+        let _g = crate::TORCH_RNG.lock();
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::open(dir.path(), &json!({})).unwrap();
+        let mut m = model();
+        let err = fit(&run, &mut m, &mut toy(Some(2)), &spec(5, None), "nan")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("non-finite") && err.contains("epoch 3") && err.contains("epoch-0001"),
+            "{err}"
+        );
+        assert_eq!(run.log().unwrap().len(), 2);
+        assert!(!run.finished());
+        // The checkpoint of epoch 2 is there and a re-run resumes from it
+        // (and stops at the same NaN).
+        assert!(dir.path().join("ckpt/epoch-0001.safetensors").is_file());
+        let err = fit(&run, &mut model(), &mut toy(Some(2)), &spec(5, None), "nan")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("epoch 3"), "{err}");
+    }
+}

@@ -1,0 +1,139 @@
+//! `epirank train global|rerank` and `epirank experiment table1` end to end
+//! on a tiny synthetic benchmark: run folders, exact resume after an
+//! interruption, refusal of a changed config, the summary.json schema.
+
+mod common;
+
+use std::path::Path;
+
+use common::{fails, ok, s, tiny_retrieve};
+use serde_json::Value;
+
+fn json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn log_lines(run: &Path) -> Vec<Value> {
+    std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Logs without their timings.
+fn untimed(v: Vec<Value>) -> Vec<Value> {
+    v.into_iter()
+        .map(|mut r| {
+            r.as_object_mut().unwrap().remove("wall_s");
+            r
+        })
+        .collect()
+}
+
+#[test]
+fn train_resume_and_table1() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
+    let cache = dir.path().join("cache");
+    let common = |out: &Path| {
+        vec![
+            "--data".to_string(),
+            s(&data).to_string(),
+            "--out".into(),
+            s(out).to_string(),
+            "--cache-dir".into(),
+            s(&cache).to_string(),
+        ]
+    };
+    let args = |v: &[String], extra: &[&str]| -> Vec<String> {
+        v.iter().cloned().chain(extra.iter().map(|x| x.to_string())).collect()
+    };
+    let call = |v: Vec<String>| ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
+
+    // Global head: straight, and interrupted after 1 epoch then resumed.
+    let (g1, g2) = (dir.path().join("g1"), dir.path().join("g2"));
+    let mut base = vec!["train".to_string(), "global".into()];
+    base.extend(common(&g1));
+    call(args(&base, &["--epochs", "4"]));
+    let mut base2 = vec!["train".to_string(), "global".into()];
+    base2.extend(common(&g2));
+    let out = call(args(&base2, &["--epochs", "4", "--stop-after-epochs", "1"]));
+    assert!(out.contains("re-run"), "{out}");
+    assert!(!g2.join("metrics.json").exists());
+    assert_eq!(log_lines(&g2).len(), 1);
+    let out = call(args(&base2, &["--epochs", "4"]));
+    assert!(out.contains("resuming"), "{out}");
+    assert_eq!(untimed(log_lines(&g1)), untimed(log_lines(&g2)));
+    let (m1, m2) = (json(&g1.join("metrics.json")), json(&g2.join("metrics.json")));
+    assert_eq!(m1["R@1"], m2["R@1"]);
+    assert_eq!(m1["mAP"], m2["mAP"]);
+    for f in ["config.json", "model.safetensors", "state.json"] {
+        assert!(g2.join(f).is_file(), "{f}");
+    }
+    assert_eq!(json(&g2.join("config.json"))["seed"], 0);
+    // A changed configuration on the same folder is refused.
+    let err = fails(
+        &args(&base2, &["--epochs", "4", "--lr", "0.5"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert!(err.contains("another configuration") && err.contains("config"), "{err}");
+
+    // RRT with the Epipolar Loss, interrupted and resumed, equals straight.
+    let (r1, r2) = (dir.path().join("r1"), dir.path().join("r2"));
+    let rr = |out: &Path| {
+        let mut v = vec!["train".to_string(), "rerank".into()];
+        v.extend(common(out));
+        v.extend(
+            ["--global", s(&g1), "--epi", "epi", "--epochs", "3", "--k", "5"]
+                .iter()
+                .map(|x| x.to_string()),
+        );
+        v
+    };
+    call(rr(&r1));
+    call(args(&rr(&r2), &["--stop-after-epochs", "2"]));
+    call(rr(&r2));
+    let (l1, l2) = (untimed(log_lines(&r1)), untimed(log_lines(&r2)));
+    assert_eq!(l1.len(), 3);
+    assert_eq!(l1, l2);
+    assert!(l1[2]["epipolar"].as_f64().unwrap() > 0.0);
+    let (a, b) = (json(&r1.join("metrics.json")), json(&r2.join("metrics.json")));
+    assert_eq!(a["method"], "rrt-epi");
+    assert_eq!(a["R@1"], b["R@1"]);
+    assert!(a["epipolar_agreement"].as_f64().is_some());
+
+    // Table 1: every row, both settings, one seed; then a re-run reads the
+    // rows back.
+    let t1 = dir.path().join("t1");
+    let mut v = vec!["experiment".to_string(), "table1".into()];
+    v.extend(common(&t1));
+    v.extend(["--seeds", "1"].iter().map(|x| x.to_string()));
+    let out = call(v.clone());
+    assert!(out.contains("table1.md"), "{out}");
+    let summary = json(&t1.join("summary.json"));
+    let rows = summary["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 14);
+    for r in rows {
+        for k in ["method", "setting", "seed", "R@1", "R@10", "R@50", "mAP", "epipolar_agreement", "chance_agreement", "wall_s"] {
+            assert!(r.get(k).is_some(), "{k} missing in {r}");
+        }
+        let rrt = r["method"].as_str().unwrap().starts_with("rrt");
+        assert_eq!(r["epipolar_agreement"].is_null(), !rrt, "{r}");
+        let path = t1
+            .join(r["setting"].as_str().unwrap())
+            .join("seed-0")
+            .join(r["method"].as_str().unwrap())
+            .join("metrics.json");
+        assert_eq!(&json(&path), r);
+    }
+    let table = std::fs::read_to_string(t1.join("table1.md")).unwrap();
+    for label in ["Epipolar Loss", "Max-Epipolar", "EPE (oracle", "finetune", "full: R@1", "masked: R@1"] {
+        assert!(table.contains(label), "{label} missing:\n{table}");
+    }
+    let again = call(v);
+    assert!(!again.contains("epoch"), "a finished table re-trained:\n{again}");
+    assert_eq!(json(&t1.join("summary.json"))["rows"], summary["rows"]);
+}
