@@ -145,7 +145,10 @@ impl Optimizer {
             grads
                 .iter()
                 .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double))
-                .fold(Tensor::zeros([], (Kind::Double, grads[0].device())), |a, b| a + b)
+                .fold(
+                    Tensor::zeros([], (Kind::Double, grads[0].device())),
+                    |a, b| a + b,
+                )
                 .sqrt()
                 .double_value(&[])
         });
@@ -214,10 +217,7 @@ impl Optimizer {
 
     /// The state as named tensors (`optim.steps`, `optim.<k>.<param>`).
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut v = vec![(
-            "optim.steps".to_string(),
-            Tensor::from_slice(&[self.steps]),
-        )];
+        let mut v = vec![("optim.steps".to_string(), Tensor::from_slice(&[self.steps]))];
         for ((name, _), st) in self.params.iter().zip(&self.state) {
             for (k, t) in st.iter().enumerate() {
                 v.push((format!("optim.{k}.{name}"), t.to_device(tch::Device::Cpu)));
@@ -262,7 +262,11 @@ impl Optimizer {
                     .get(name)
                     .with_context(|| format!("checkpoint lacks {name}"))?;
                 if src.size() != p.size() {
-                    bail!("checkpoint's {name} is {:?}, the variable {:?}", src.size(), p.size());
+                    bail!(
+                        "checkpoint's {name} is {:?}, the variable {:?}",
+                        src.size(),
+                        p.size()
+                    );
                 }
                 p.copy_(&src.to_kind(p.kind()));
             }
@@ -393,7 +397,10 @@ mod tests {
                     opt.load_state(&st).unwrap();
                 }
                 opt.zero_grad();
-                lin.forward(&x).pow_tensor_scalar(2).sum(Kind::Float).backward();
+                lin.forward(&x)
+                    .pow_tensor_scalar(2)
+                    .sum(Kind::Float)
+                    .backward();
                 opt.step(0.05);
             }
             lin.ws.copy()
@@ -434,7 +441,10 @@ mod tests {
         opt.step(0.1);
         assert!(a.double_value(&[0]) < 1.0);
         let mut st: BTreeMap<String, Tensor> = opt.state_tensors().into_iter().collect();
-        st.insert("optim.0.a.w".into(), Tensor::zeros([3], (Kind::Float, Device::Cpu)));
+        st.insert(
+            "optim.0.a.w".into(),
+            Tensor::zeros([3], (Kind::Float, Device::Cpu)),
+        );
         let err = opt.load_state(&st).unwrap_err().to_string();
         assert!(err.contains("a.w"), "{err}");
         assert!(Optimizer::new(&vs, &["zzz".into()], spec(Rule::ADAM, 0.0)).is_err());

@@ -491,18 +491,37 @@ mod tests {
         // Uninterrupted.
         let (a, b) = (dir.path().join("a"), dir.path().join("b"));
         let mut m = model();
-        fit(&RunDir::open(&a, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, None), "a").unwrap();
+        fit(
+            &RunDir::open(&a, &cfg).unwrap(),
+            &mut m,
+            &mut toy(None),
+            &spec(5, None),
+            "a",
+        )
+        .unwrap();
         let straight = remap_w(&m);
         // Interrupted after 2 epochs, then re-run on the same folder by a
         // fresh process (a fresh model).
         let mut m = model();
-        let o = fit(&RunDir::open(&b, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, Some(2)), "b")
-            .unwrap();
+        let o = fit(
+            &RunDir::open(&b, &cfg).unwrap(),
+            &mut m,
+            &mut toy(None),
+            &spec(5, Some(2)),
+            "b",
+        )
+        .unwrap();
         assert!(!o.finished);
         assert!(!RunDir::open(&b, &cfg).unwrap().finished());
         let mut m = model();
-        let o = fit(&RunDir::open(&b, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, None), "b")
-            .unwrap();
+        let o = fit(
+            &RunDir::open(&b, &cfg).unwrap(),
+            &mut m,
+            &mut toy(None),
+            &spec(5, None),
+            "b",
+        )
+        .unwrap();
         assert_eq!((o.resumed_from, o.finished), (2, true));
         assert_eq!((remap_w(&m) - &straight).abs().max().double_value(&[]), 0.0);
         // The log has one record per epoch, the same as the straight run's
@@ -523,12 +542,21 @@ mod tests {
         assert_eq!(la, lb);
         // A finished run is loaded, not retrained; the final model loads.
         let mut m = model();
-        let o = fit(&RunDir::open(&b, &cfg).unwrap(), &mut m, &mut toy(None), &spec(5, None), "b")
-            .unwrap();
+        let o = fit(
+            &RunDir::open(&b, &cfg).unwrap(),
+            &mut m,
+            &mut toy(None),
+            &spec(5, None),
+            "b",
+        )
+        .unwrap();
         assert_eq!(o.resumed_from, 5);
         assert_eq!((remap_w(&m) - &straight).abs().max().double_value(&[]), 0.0);
         let fin = RetrievalModel::load(&b.join("model.safetensors"), Device::Cpu).unwrap();
-        assert_eq!((remap_w(&fin) - &straight).abs().max().double_value(&[]), 0.0);
+        assert_eq!(
+            (remap_w(&fin) - &straight).abs().max().double_value(&[]),
+            0.0
+        );
         // Old checkpoints are pruned to the last two.
         assert_eq!(std::fs::read_dir(b.join("ckpt")).unwrap().count(), 2);
     }

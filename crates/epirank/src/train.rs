@@ -190,7 +190,9 @@ impl Task for GlobalTask {
         _epoch: usize,
         _rng: &mut ChaCha8Rng,
     ) -> Result<StepLoss> {
-        let x = self.pooled.index_select(0, &index(&ix, self.pooled.device()));
+        let x = self
+            .pooled
+            .index_select(0, &index(&ix, self.pooled.device()));
         let d = l2_normalize(&model.remap.forward(&x));
         let loss = contrastive_loss(
             &d,
@@ -330,11 +332,7 @@ impl<'a> RerankTask<'a> {
 
     /// Backbone maps `[3b, C, s, s]` of the batch's images (anchors,
     /// positives, negatives) and their cameras as fed to the network.
-    fn maps(
-        &self,
-        model: &RetrievalModel,
-        t: &[Triplet],
-    ) -> Result<(Tensor, Vec<Option<Camera>>)> {
+    fn maps(&self, model: &RetrievalModel, t: &[Triplet]) -> Result<(Tensor, Vec<Option<Camera>>)> {
         let order: Vec<(usize, u64)> = [0, 1, 2]
             .iter()
             .flat_map(|&r| {
@@ -421,7 +419,14 @@ pub fn epe_angles(
         None => random_fundamental(rng, &c1.k, &c2.k)?,
     };
     let px = random_pixel(rng, c2.width, c2.height);
-    let a = epipolar_plane_angles(&f, &c2.k, (c1.width, c1.height), (c2.width, c2.height), s, &px)?;
+    let a = epipolar_plane_angles(
+        &f,
+        &c2.k,
+        (c1.width, c1.height),
+        (c2.width, c2.height),
+        s,
+        &px,
+    )?;
     Ok((
         a.image1.iter().map(|&v| v as f32).collect(),
         a.image2.iter().map(|&v| v as f32).collect(),
@@ -448,7 +453,11 @@ fn epe_batch(
         y.extend(b);
     }
     let b = matching.len() as i64;
-    let t = |v: Vec<f32>| Tensor::from_slice(&v).view([b, (s * s) as i64]).to_device(device);
+    let t = |v: Vec<f32>| {
+        Tensor::from_slice(&v)
+            .view([b, (s * s) as i64])
+            .to_device(device)
+    };
     Ok((t(x), t(y)))
 }
 
@@ -540,9 +549,11 @@ impl Task for RerankTask<'_> {
                 let (mut g12, mut g21, mut valid) = (Vec::new(), Vec::new(), Vec::new());
                 let empty = || std::iter::repeat_n(0f32, (s2 * s2) as usize);
                 for i in 0..b {
-                    match c_src[i].as_ref().zip(c_tgt[i].as_ref()).and_then(|(c1, c2)| {
-                        guides_of(c1, c2, s, self.cfg.guide)
-                    }) {
+                    match c_src[i]
+                        .as_ref()
+                        .zip(c_tgt[i].as_ref())
+                        .and_then(|(c1, c2)| guides_of(c1, c2, s, self.cfg.guide))
+                    {
                         Some((x, y)) => {
                             g12.extend(x);
                             g21.extend(y);
@@ -633,7 +644,11 @@ pub fn backbone_cache(
     let mut maps = Vec::new();
     for batch in Loader::start(jobs, size, norm, 32, 2, OnError::Fail) {
         let batch = batch?;
-        let px: Vec<f32> = batch.samples.iter().flat_map(|s| s.pixels.iter().copied()).collect();
+        let px: Vec<f32> = batch
+            .samples
+            .iter()
+            .flat_map(|s| s.pixels.iter().copied())
+            .collect();
         let x = Tensor::from_slice(&px)
             .view([batch.samples.len() as i64, 3, size as i64, size as i64])
             .to_device(device);
@@ -703,7 +718,10 @@ pub fn evaluate_reranking(
             .expand([ix.len() as i64, -1, -1, -1], false);
         let epe = if epe_oracle {
             let c1: Vec<_> = top.iter().map(|_| cache.cameras[q].clone()).collect();
-            let c2: Vec<_> = top.iter().map(|&j| cache.cameras[j as usize].clone()).collect();
+            let c2: Vec<_> = top
+                .iter()
+                .map(|&j| cache.cameras[j as usize].clone())
+                .collect();
             let m: Vec<bool> = top
                 .iter()
                 .map(|&j| cache.labels[j as usize] == cache.labels[q])
@@ -880,7 +898,13 @@ mod tests {
         }
     }
 
-    fn fit_in_tmp<T: Task>(m: &mut RetrievalModel, task: &mut T, epochs: usize, lr: f64, trainable: Vec<String>) -> Vec<serde_json::Value> {
+    fn fit_in_tmp<T: Task>(
+        m: &mut RetrievalModel,
+        task: &mut T,
+        epochs: usize,
+        lr: f64,
+        trainable: Vec<String>,
+    ) -> Vec<serde_json::Value> {
         let dir = tempfile::tempdir().unwrap();
         let run = crate::run::RunDir::open(dir.path(), &serde_json::json!({})).unwrap();
         let spec = crate::run::FitSpec {
@@ -976,7 +1000,9 @@ mod tests {
         // Reranking and agreement run, and agreement is a fraction.
         let (g, r) = evaluate_reranking(&m, &cache, &global, 4, &[1, 10], false, 0).unwrap();
         assert_eq!((g.n_queries, r.n_queries), (18, 18));
-        let (a, c) = attention_agreement(&m, &cache, 10, false, 0).unwrap().unwrap();
+        let (a, c) = attention_agreement(&m, &cache, 10, false, 0)
+            .unwrap()
+            .unwrap();
         assert!((0.0..=1.0).contains(&a) && c > 0.0 && c < 1.0);
     }
 
@@ -986,7 +1012,8 @@ mod tests {
         let cache = toy_cache();
         let mut m = small_rrt();
         let global = global_descriptors(&m, &cache);
-        let mut task = RerankTask::new(rerank_cfg(EpiLoss::None, true), &cache, &global, None).unwrap();
+        let mut task =
+            RerankTask::new(rerank_cfg(EpiLoss::None, true), &cache, &global, None).unwrap();
         let log = fit_in_tmp(&mut m, &mut task, 2, 1e-3, trainable(Stage::Frozen));
         assert!(log[1]["match"].as_f64().unwrap().is_finite());
         // The oracle's encoding changes the scores: with and without EPE differ.
@@ -998,7 +1025,10 @@ mod tests {
         // point and of its correspondence agree (angles equal across images
         // for corresponding cells is tested in epirank-geometry); here check
         // that a random F gives different angles from the true F.
-        let (c1, c2) = (cache.cameras[0].as_ref().unwrap(), cache.cameras[1].as_ref().unwrap());
+        let (c1, c2) = (
+            cache.cameras[0].as_ref().unwrap(),
+            cache.cameras[1].as_ref().unwrap(),
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let (t1, _) = epe_angles(c1, c2, true, 7, &mut rng).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);

@@ -47,7 +47,10 @@ fn train_resume_and_table1() {
         ]
     };
     let args = |v: &[String], extra: &[&str]| -> Vec<String> {
-        v.iter().cloned().chain(extra.iter().map(|x| x.to_string())).collect()
+        v.iter()
+            .cloned()
+            .chain(extra.iter().map(|x| x.to_string()))
+            .collect()
     };
     let call = |v: Vec<String>| ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
 
@@ -65,7 +68,10 @@ fn train_resume_and_table1() {
     let out = call(args(&base2, &["--epochs", "4"]));
     assert!(out.contains("resuming"), "{out}");
     assert_eq!(untimed(log_lines(&g1)), untimed(log_lines(&g2)));
-    let (m1, m2) = (json(&g1.join("metrics.json")), json(&g2.join("metrics.json")));
+    let (m1, m2) = (
+        json(&g1.join("metrics.json")),
+        json(&g2.join("metrics.json")),
+    );
     assert_eq!(m1["R@1"], m2["R@1"]);
     assert_eq!(m1["mAP"], m2["mAP"]);
     for f in ["config.json", "model.safetensors", "state.json"] {
@@ -79,7 +85,10 @@ fn train_resume_and_table1() {
             .map(String::as_str)
             .collect::<Vec<_>>(),
     );
-    assert!(err.contains("another configuration") && err.contains("config"), "{err}");
+    assert!(
+        err.contains("another configuration") && err.contains("config"),
+        "{err}"
+    );
 
     // RRT with the Epipolar Loss, interrupted and resumed, equals straight.
     let (r1, r2) = (dir.path().join("r1"), dir.path().join("r2"));
@@ -87,9 +96,18 @@ fn train_resume_and_table1() {
         let mut v = vec!["train".to_string(), "rerank".into()];
         v.extend(common(out));
         v.extend(
-            ["--global", s(&g1), "--epi", "epi", "--epochs", "3", "--k", "5"]
-                .iter()
-                .map(|x| x.to_string()),
+            [
+                "--global",
+                s(&g1),
+                "--epi",
+                "epi",
+                "--epochs",
+                "3",
+                "--k",
+                "5",
+            ]
+            .iter()
+            .map(|x| x.to_string()),
         );
         v
     };
@@ -100,7 +118,10 @@ fn train_resume_and_table1() {
     assert_eq!(l1.len(), 3);
     assert_eq!(l1, l2);
     assert!(l1[2]["epipolar"].as_f64().unwrap() > 0.0);
-    let (a, b) = (json(&r1.join("metrics.json")), json(&r2.join("metrics.json")));
+    let (a, b) = (
+        json(&r1.join("metrics.json")),
+        json(&r2.join("metrics.json")),
+    );
     assert_eq!(a["method"], "rrt-epi");
     assert_eq!(a["R@1"], b["R@1"]);
     assert!(a["epipolar_agreement"].as_f64().is_some());
@@ -117,7 +138,18 @@ fn train_resume_and_table1() {
     let rows = summary["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 14);
     for r in rows {
-        for k in ["method", "setting", "seed", "R@1", "R@10", "R@50", "mAP", "epipolar_agreement", "chance_agreement", "wall_s"] {
+        for k in [
+            "method",
+            "setting",
+            "seed",
+            "R@1",
+            "R@10",
+            "R@50",
+            "mAP",
+            "epipolar_agreement",
+            "chance_agreement",
+            "wall_s",
+        ] {
             assert!(r.get(k).is_some(), "{k} missing in {r}");
         }
         let rrt = r["method"].as_str().unwrap().starts_with("rrt");
@@ -130,10 +162,20 @@ fn train_resume_and_table1() {
         assert_eq!(&json(&path), r);
     }
     let table = std::fs::read_to_string(t1.join("table1.md")).unwrap();
-    for label in ["Epipolar Loss", "Max-Epipolar", "EPE (oracle", "finetune", "full: R@1", "masked: R@1"] {
+    for label in [
+        "Epipolar Loss",
+        "Max-Epipolar",
+        "EPE (oracle",
+        "finetune",
+        "full: R@1",
+        "masked: R@1",
+    ] {
         assert!(table.contains(label), "{label} missing:\n{table}");
     }
     let again = call(v);
-    assert!(!again.contains("epoch"), "a finished table re-trained:\n{again}");
+    assert!(
+        !again.contains("epoch"),
+        "a finished table re-trained:\n{again}"
+    );
     assert_eq!(json(&t1.join("summary.json"))["rows"], summary["rows"]);
 }

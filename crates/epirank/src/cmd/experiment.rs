@@ -158,37 +158,44 @@ impl PresetName {
                 }
             }
             PresetName::Cpu => {
-                let adam = |lr: f64, warmup: usize| OptimSpec {
+                // Found by a probe on the demo's caches: post-norm RRT needs a
+                // short warm-up and clipping (Adam 1e-3 without them
+                // collapses to a constant logit; 3e-4 without warm-up stalls
+                // at chance for most of the budget).
+                let adam = |lr: f64, warmup: usize, decay_every: usize| OptimSpec {
                     rule: Rule::ADAM,
                     lr,
                     weight_decay: 0.0,
                     warmup_steps: warmup,
-                    decay_every: 0,
-                    gamma: 1.0,
-                    smooth_decay: false,
+                    decay_every,
+                    gamma: if decay_every > 0 { 0.1 } else { 1.0 },
+                    smooth_decay: true,
                     clip_norm: Some(1.0),
                 };
                 let rrt = RerankConfig {
                     lambda: 2e-4,
-                    ..rrt_base(10, 32, adam(1e-4, 200))
+                    ..rrt_base(5, 16, adam(3e-4, 40, 5))
                 };
                 Preset {
                     name: "cpu".into(),
                     global: GlobalConfig {
                         epochs: 60,
                         instances_per_batch: 32,
-                        optim: adam(1e-3, 0),
+                        optim: OptimSpec {
+                            clip_norm: None,
+                            ..adam(1e-3, 0, 0)
+                        },
                     },
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         epochs: 1,
                         batch: 8,
                         max_steps_per_epoch: Some(20),
-                        optim: adam(1e-5, 0),
+                        optim: adam(1e-5, 0, 0),
                         ..rrt.clone()
                     },
                     rrt,
-                    k: 20,
+                    k: 10,
                     agreement_pairs: 200,
                 }
             }
@@ -238,7 +245,10 @@ impl SettingData {
         let test_manifest = Manifest::read(&tep, None)?;
         let t0 = Instant::now();
         let mut stores = Vec::new();
-        for (m, path, split) in [(&train_manifest, &trp, "train"), (&test_manifest, &tep, "test")] {
+        for (m, path, split) in [
+            (&train_manifest, &trp, "train"),
+            (&test_manifest, &tep, "test"),
+        ] {
             let out = cache_path(cache_dir, split, m, masked);
             extract(&ExtractArgs {
                 manifest: path.clone(),
@@ -423,7 +433,13 @@ pub fn global_model(
         trainable: vec!["remap.".into()],
         stop_after,
     };
-    fit(&run, &mut m, &mut task, &spec, &format!("global-trained {} seed {seed}", sd.setting))?;
+    fit(
+        &run,
+        &mut m,
+        &mut task,
+        &spec,
+        &format!("global-trained {} seed {seed}", sd.setting),
+    )?;
     Ok((m, run))
 }
 
@@ -493,13 +509,25 @@ pub fn run_row(
         return serde_json::from_str(&text)
             .with_context(|| format!("{}: malformed; delete it to redo the row", done.display()));
     }
-    emit(&format!("== {} · {} · seed {seed}\n", method.name(), sd.setting));
+    emit(&format!(
+        "== {} · {} · seed {seed}\n",
+        method.name(),
+        sd.setting
+    ));
     let t0 = Instant::now();
     let row = match method {
         Method::GlobalPretrained => {
             let pre = epirank_retrieval::store::read_global(&sd.test_store)?;
-            let m = epirank_retrieval::evaluate_descriptors(&pre.data, pre.dim, &sd.test.labels, &KS)?;
-            row_json(method, sd.setting, seed, &m, None, t0.elapsed().as_secs_f64())
+            let m =
+                epirank_retrieval::evaluate_descriptors(&pre.data, pre.dim, &sd.test.labels, &KS)?;
+            row_json(
+                method,
+                sd.setting,
+                seed,
+                &m,
+                None,
+                t0.elapsed().as_secs_f64(),
+            )
         }
         Method::GlobalTrained => {
             let (m, run) = global_model(sd, preset, &preset.global, seed, &dir.join("run"), None)?;
@@ -522,8 +550,7 @@ pub fn run_row(
                 let fcfg = Method::RrtFrozen.rrt_config(preset).expect("rrt");
                 let fdir = group.join(Method::RrtFrozen.name()).join("run");
                 let label = format!("rrt-frozen {} seed {seed}", sd.setting);
-                let (_, frun) =
-                    rrt_model(
+                let (_, frun) = rrt_model(
                     sd,
                     preset,
                     &fcfg,
@@ -565,7 +592,10 @@ pub fn run_row(
         }
     };
     std::fs::create_dir_all(&dir)?;
-    write_atomic(&done, (serde_json::to_string_pretty(&row)? + "\n").as_bytes())?;
+    write_atomic(
+        &done,
+        (serde_json::to_string_pretty(&row)? + "\n").as_bytes(),
+    )?;
     Ok(row)
 }
 
@@ -574,8 +604,8 @@ pub fn run_row(
 fn mean_std(v: &[f64]) -> (f64, Option<f64>) {
     let n = v.len() as f64;
     let m = v.iter().sum::<f64>() / n;
-    let sd = (v.len() > 1)
-        .then(|| (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt());
+    let sd =
+        (v.len() > 1).then(|| (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt());
     (m, sd)
 }
 
@@ -604,13 +634,20 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> Strin
     }
     s += "---|---|\n";
     for method in Method::ALL {
-        let mine: Vec<&Value> = rows.iter().filter(|r| r["method"] == method.name()).collect();
+        let mine: Vec<&Value> = rows
+            .iter()
+            .filter(|r| r["method"] == method.name())
+            .collect();
         if mine.is_empty() {
             continue;
         }
         s += &format!("| {} |", method.label());
         for st in settings {
-            let r: Vec<&Value> = mine.iter().copied().filter(|r| r["setting"] == *st).collect();
+            let r: Vec<&Value> = mine
+                .iter()
+                .copied()
+                .filter(|r| r["setting"] == *st)
+                .collect();
             for k in ["R@1", "R@10", "R@50", "mAP"] {
                 s += &format!(" {} |", fmt_cell(&r, k, 2));
             }
@@ -693,7 +730,10 @@ pub fn table1(a: &Table1Args) -> Result<String> {
     let methods: Vec<Method> = if a.methods.is_empty() {
         Method::ALL.to_vec()
     } else {
-        Method::ALL.into_iter().filter(|m| a.methods.contains(m)).collect()
+        Method::ALL
+            .into_iter()
+            .filter(|m| a.methods.contains(m))
+            .collect()
     };
     let preset = a.preset.preset();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -770,17 +810,28 @@ mod tests {
     #[test]
     fn rows_have_equal_rrt_budgets() {
         let p = PresetName::Cpu.preset();
-        let cfgs: Vec<RerankConfig> = [Method::RrtFrozen, Method::RrtEpeOracle, Method::RrtEpi, Method::RrtMaxepi]
-            .iter()
-            .map(|m| m.rrt_config(&p).unwrap())
-            .collect();
+        let cfgs: Vec<RerankConfig> = [
+            Method::RrtFrozen,
+            Method::RrtEpeOracle,
+            Method::RrtEpi,
+            Method::RrtMaxepi,
+        ]
+        .iter()
+        .map(|m| m.rrt_config(&p).unwrap())
+        .collect();
         for c in &cfgs {
-            assert_eq!((c.epochs, c.batch, &c.optim), (cfgs[0].epochs, cfgs[0].batch, &cfgs[0].optim));
+            assert_eq!(
+                (c.epochs, c.batch, &c.optim),
+                (cfgs[0].epochs, cfgs[0].batch, &cfgs[0].optim)
+            );
             assert_eq!(c.stage, Stage::Frozen);
         }
         assert_eq!(cfgs[2].epi, EpiLoss::Epi);
         assert_eq!(cfgs[3].epi, EpiLoss::MaxEpi);
         assert!(cfgs[1].epe && !cfgs[0].epe);
-        assert_eq!(Method::RrtFinetune.rrt_config(&p).unwrap().stage, Stage::Finetune);
+        assert_eq!(
+            Method::RrtFinetune.rrt_config(&p).unwrap().stage,
+            Stage::Finetune
+        );
     }
 }

@@ -125,10 +125,12 @@ pub fn run(args: TrainArgs) -> Result<()> {
             if let Some(lr) = c.lr {
                 cfg.optim.lr = lr;
             }
-            let (m, run) =
-                global_model(&sd, &preset, &cfg, c.seed, &c.out, c.stop_after_epochs)?;
+            let (m, run) = global_model(&sd, &preset, &cfg, c.seed, &c.out, c.stop_after_epochs)?;
             if !run.finished() {
-                emit(&format!("stopped; re-run the same command to resume {}\n", c.out.display()));
+                emit(&format!(
+                    "stopped; re-run the same command to resume {}\n",
+                    c.out.display()
+                ));
                 return Ok(());
             }
             let g = global_descriptors(&m, &sd.test);
@@ -192,7 +194,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 c.stop_after_epochs,
             )?;
             if !run.finished() {
-                emit(&format!("stopped; re-run the same command to resume {}\n", c.out.display()));
+                emit(&format!(
+                    "stopped; re-run the same command to resume {}\n",
+                    c.out.display()
+                ));
                 return Ok(());
             }
             let finetuned;
