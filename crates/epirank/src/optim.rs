@@ -52,12 +52,10 @@ pub struct OptimSpec {
 impl OptimSpec {
     /// The rate at `epoch` and global step `step` (both from 0).
     pub fn lr_at(&self, epoch: usize, step: usize) -> f64 {
-        let decay = if self.decay_every > 0 && self.smooth_decay {
-            self.gamma.powf(epoch as f64 / self.decay_every as f64)
-        } else if self.decay_every > 0 {
-            self.gamma.powi((epoch / self.decay_every) as i32)
-        } else {
-            1.0
+        let decay = match epoch.checked_div(self.decay_every) {
+            None => 1.0,
+            Some(_) if self.smooth_decay => self.gamma.powf(epoch as f64 / self.decay_every as f64),
+            Some(k) => self.gamma.powi(k as i32),
         };
         let warm = if self.warmup_steps > 0 {
             ((step + 1) as f64 / self.warmup_steps as f64).min(1.0)

@@ -436,7 +436,7 @@ mod tests {
                 .pow_tensor_scalar(2)
                 .mean(Kind::Float);
             if self.nan_at == Some(epoch) {
-                loss = loss * f64::NAN;
+                loss *= f64::NAN;
             }
             let v = loss.double_value(&[]);
             Ok(StepLoss {

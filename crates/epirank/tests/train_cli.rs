@@ -9,6 +9,10 @@ use std::path::Path;
 use common::{fails, ok, s, tiny_retrieve};
 use serde_json::Value;
 
+/// The tests of this file each run training processes on both cores; one
+/// at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn json(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
@@ -33,6 +37,7 @@ fn untimed(v: Vec<Value>) -> Vec<Value> {
 
 #[test]
 fn train_resume_and_table1() {
+    let _g = SERIAL.lock();
     let dir = tempfile::tempdir().unwrap();
     let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
     let cache = dir.path().join("cache");
@@ -178,4 +183,57 @@ fn train_resume_and_table1() {
         "a finished table re-trained:\n{again}"
     );
     assert_eq!(json(&t1.join("summary.json"))["rows"], summary["rows"]);
+}
+
+#[test]
+fn demo_runs_and_reruns_from_what_is_done() {
+    let _g = SERIAL.lock();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let args = [
+        "demo",
+        "--out",
+        s(&out),
+        "--instances-per-category",
+        "2",
+        "--rrt-epochs",
+        "1",
+    ];
+    let text = ok(&args);
+    assert!(
+        text.contains("summary.json") && text.contains("RRT w/ Epipolar Loss"),
+        "{text}"
+    );
+    let summary = json(&out.join("summary.json"));
+    let methods: Vec<&str> = summary["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        methods,
+        [
+            "global-pretrained",
+            "global-trained",
+            "rrt-frozen",
+            "rrt-epi"
+        ]
+    );
+    for r in summary["rows"].as_array().unwrap() {
+        let r1 = r["R@1"].as_f64().unwrap();
+        assert!((0.0..=100.0).contains(&r1), "{r}");
+    }
+    // A re-run trains nothing and reports the same rows.
+    let again = ok(&args);
+    assert!(!again.contains("epoch 1/"), "{again}");
+    let rows = |v: &Value| {
+        v["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| (r["method"].clone(), r["R@1"].clone(), r["mAP"].clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(rows(&json(&out.join("summary.json"))), rows(&summary));
 }

@@ -628,11 +628,14 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> Strin
     for st in settings {
         s += &format!(" {st}: R@1 | R@10 | R@50 | mAP |");
     }
-    s += " attention on epipolar cells (chance), % | wall s |\n|---|";
-    for _ in settings {
-        s += "---|---|---|---|";
+    for st in settings {
+        s += &format!(" {st}: on epipolar cells (chance) |");
     }
-    s += "---|---|\n";
+    s += " wall s |\n|---|";
+    for _ in settings {
+        s += "---|---|---|---|---|";
+    }
+    s += "---|\n";
     for method in Method::ALL {
         let mine: Vec<&Value> = rows
             .iter()
@@ -642,26 +645,35 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> Strin
             continue;
         }
         s += &format!("| {} |", method.label());
-        for st in settings {
-            let r: Vec<&Value> = mine
-                .iter()
+        let of = |st: &str| -> Vec<&Value> {
+            mine.iter()
                 .copied()
-                .filter(|r| r["setting"] == *st)
-                .collect();
+                .filter(|r| r["setting"] == st)
+                .collect()
+        };
+        for st in settings {
             for k in ["R@1", "R@10", "R@50", "mAP"] {
-                s += &format!(" {} |", fmt_cell(&r, k, 2));
+                s += &format!(" {} |", fmt_cell(&of(st), k, 2));
             }
         }
-        let a = fmt_cell(&mine, "epipolar_agreement", 1);
-        let c = fmt_cell(&mine, "chance_agreement", 1);
-        let agree = if a == "–" { a } else { format!("{a} ({c})") };
+        for st in settings {
+            let r = of(st);
+            let a = fmt_cell(&r, "epipolar_agreement", 1);
+            let c = fmt_cell(&r, "chance_agreement", 1);
+            s += &if a == "–" {
+                " – |".to_string()
+            } else {
+                format!(" {a} ({c}) |")
+            };
+        }
         let wall: f64 = mine.iter().filter_map(|r| r["wall_s"].as_f64()).sum();
-        s += &format!(" {agree} | {wall:.0} |\n");
+        s += &format!(" {wall:.0} |\n");
     }
-    s += &format!(
-        "\nMean ± sample std over {seeds} seed{}; metrics in percent; wall s is the sum over settings and seeds.\n",
-        if seeds == 1 { "" } else { "s" }
-    );
+    s += &if seeds == 1 {
+        "\nOne seed (no spread); metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings.\n".to_string()
+    } else {
+        format!("\nMean ± sample std over {seeds} seeds; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings and seeds.\n")
+    };
     s
 }
 
@@ -759,7 +771,7 @@ pub fn table1(a: &Table1Args) -> Result<String> {
         "preset": preset.name,
         "data": a.data,
         "seeds": a.seeds,
-        "wall_s": t0.elapsed().as_secs_f64(),
+        "invocation_s": t0.elapsed().as_secs_f64(),
     });
     write_atomic(
         &a.out.join("summary.json"),
