@@ -355,22 +355,7 @@ impl<'a> RerankTask<'a> {
                 let samples = order
                     .par_iter()
                     .map(|&(i, seed)| {
-                        let job = LoadJob {
-                            image: m.image_path(i),
-                            mask: if src.masked {
-                                Some(m.mask_path(i).with_context(|| {
-                                    format!(
-                                        "{} line {}: the masked setting needs a mask",
-                                        m.source.display(),
-                                        i + 1
-                                    )
-                                })?)
-                            } else {
-                                None
-                            },
-                            has_camera: m.records[i].camera.is_some(),
-                            augment_seed: Some(seed),
-                        };
+                        let job = load_job(m, i, src.masked, Some(seed))?;
                         let s = load_sample(&job, src.size, &src.norm)?;
                         let cam = match &m.records[i].camera {
                             Some(c) => Some(s.transform.apply_to_camera(c)?),
@@ -391,6 +376,27 @@ impl<'a> RerankTask<'a> {
             }
         }
     }
+}
+
+/// The load job of record `i` (with its mask in the masked setting).
+fn load_job(m: &Manifest, i: usize, masked: bool, augment_seed: Option<u64>) -> Result<LoadJob> {
+    let mask = if masked {
+        Some(m.mask_path(i).with_context(|| {
+            format!(
+                "{} line {}: the masked setting needs a mask",
+                m.source.display(),
+                i + 1
+            )
+        })?)
+    } else {
+        None
+    };
+    Ok(LoadJob {
+        image: m.image_path(i),
+        mask,
+        has_camera: m.records[i].camera.is_some(),
+        augment_seed,
+    })
 }
 
 /// Guides `(G12, G21)` `[s², s²]` of two network-input cameras.
@@ -600,6 +606,20 @@ pub fn trainable(stage: Stage) -> Vec<String> {
     v
 }
 
+/// The test features of an RRT stage when they are not the cached frozen
+/// maps: after finetuning, the maps through the finetuned backbone.
+pub fn finetuned_test_cache(
+    model: &RetrievalModel,
+    stage: Stage,
+    manifest: &Manifest,
+    masked: bool,
+) -> Result<Option<FeatureCache>> {
+    match stage {
+        Stage::Frozen => Ok(None),
+        Stage::Finetune => backbone_cache(model, manifest, masked, "test features").map(Some),
+    }
+}
+
 /// Backbone maps `[N, C, s, s]` of every image of `manifest` under the
 /// test-time transform through `model`'s backbone (the finetuned rows'
 /// evaluation), as a [`FeatureCache`].
@@ -616,24 +636,7 @@ pub fn backbone_cache(
         std: sd.map(|v| v as f32),
     };
     let jobs = (0..manifest.len())
-        .map(|i| {
-            Ok(LoadJob {
-                image: manifest.image_path(i),
-                mask: if masked {
-                    Some(manifest.mask_path(i).with_context(|| {
-                        format!(
-                            "{} line {}: the masked setting needs a mask",
-                            manifest.source.display(),
-                            i + 1
-                        )
-                    })?)
-                } else {
-                    None
-                },
-                has_camera: manifest.records[i].camera.is_some(),
-                augment_seed: None,
-            })
-        })
+        .map(|i| load_job(manifest, i, masked, None))
         .collect::<Result<Vec<_>>>()?;
     let device = model.vs.device();
     let bar = indicatif::ProgressBar::new(manifest.len() as u64).with_style(

@@ -578,13 +578,8 @@ pub fn run_row(
                 None,
             )?;
             let t1 = Instant::now();
-            let finetuned;
-            let test = if cfg.stage == Stage::Finetune {
-                finetuned = backbone_cache(&m, &sd.test_manifest, sd.masked, "test features")?;
-                &finetuned
-            } else {
-                &sd.test
-            };
+            let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
+            let test = finetuned.as_ref().unwrap_or(&sd.test);
             let (_, rm) = evaluate_reranking(&m, test, &gtest, preset.k, &KS, cfg.epe, seed)?;
             let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
             let wall = logged_seconds(&run) + t1.elapsed().as_secs_f64();

@@ -200,13 +200,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 ));
                 return Ok(());
             }
-            let finetuned;
-            let test = if cfg.stage == Stage::Finetune {
-                finetuned = backbone_cache(&m, &sd.test_manifest, sd.masked, "test features")?;
-                &finetuned
-            } else {
-                &sd.test
-            };
+            let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
+            let test = finetuned.as_ref().unwrap_or(&sd.test);
             let k = a.k.unwrap_or(preset.k);
             let (gmet, rmet) = evaluate_reranking(&m, test, &gtest, k, &KS, cfg.epe, c.seed)?;
             let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, c.seed)?;
