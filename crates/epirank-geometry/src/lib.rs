@@ -15,6 +15,11 @@
 //! - [`json`]: the camera JSON schema of manifests and `pair.json`.
 //!
 //! Try it: `cargo run -p epirank -- geometry guide --cameras examples/pair.json --grid 7`.
+//!
+//! Cameras come from manifests (`epirank-data` converts CO3D viewpoints once,
+//! at the dataset builder); `F`, guides and plane angles go on to
+//! `epirank-train`, which turns them into the tensors of the Epipolar Loss
+//! and the EPE.
 
 pub mod camera;
 pub mod co3d;

@@ -163,17 +163,11 @@ impl RetrievalModel {
         save_atomic(&self.vs, path)?;
         let side = sidecar_path(path);
         let doc = serde_json::json!({ "config": self.config, "extra": extra });
-        let tmp = side.with_extension(format!("tmp{}", std::process::id()));
-        let err = |e: std::io::Error| ModelError::Sidecar {
+        let text = serde_json::to_string_pretty(&doc).expect("json") + "\n";
+        epirank_fs::write_atomic(&side, text.as_bytes()).map_err(|e| ModelError::Sidecar {
             path: side.clone(),
-            reason: e.to_string(),
-        };
-        std::fs::write(
-            &tmp,
-            serde_json::to_string_pretty(&doc).expect("json") + "\n",
-        )
-        .map_err(err)?;
-        std::fs::rename(&tmp, &side).map_err(err)?;
+            reason: e.source.to_string(),
+        })?;
         Ok(())
     }
 

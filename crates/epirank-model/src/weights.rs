@@ -323,14 +323,12 @@ pub fn write_named_atomic(named: &[(String, Tensor)], path: &Path) -> Result<(),
         path: path.to_path_buf(),
         reason,
     };
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
-    }
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
     let named: Vec<(&str, Tensor)> = named
         .iter()
         .map(|(k, v)| (k.as_str(), v.contiguous()))
         .collect();
-    Tensor::write_safetensors(&named, &tmp).map_err(|e| err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+    epirank_fs::write_atomic_with(path, |tmp| {
+        Tensor::write_safetensors(&named, tmp).map_err(std::io::Error::other)
+    })
+    .map_err(|e| err(e.source.to_string()))
 }

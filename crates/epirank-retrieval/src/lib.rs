@@ -26,6 +26,11 @@
 //! blocked similarity pass and one counting pass per positive. 90,000 ×
 //! 90,000 descriptors of dimension 128 take well under a minute on 2 cores;
 //! `cargo bench -p epirank-retrieval --bench map -- --n 90000` measures it.
+//!
+//! Data comes in as descriptors (a [`store`] written by `epirank-train`'s
+//! extraction), rankings (ranking files, or a reranked top-K) and labels
+//! from manifests; [`Metrics`] go out as `metrics.json`
+//! ([`Metrics::to_json`]) and the tables of the CLI and the experiments.
 
 #![warn(missing_docs)]
 

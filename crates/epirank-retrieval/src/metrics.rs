@@ -38,6 +38,19 @@ pub struct Metrics {
 }
 
 impl Metrics {
+    /// The `metrics.json` form (a stable interface): `"R@K"` for each
+    /// cut-off and `"mAP"` in percent, plus `n_queries` and `n_excluded`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut o = serde_json::Map::new();
+        for &(k, r) in &self.r_at_k {
+            o.insert(format!("R@{k}"), serde_json::json!(100.0 * r));
+        }
+        o.insert("mAP".into(), serde_json::json!(100.0 * self.map));
+        o.insert("n_queries".into(), serde_json::json!(self.n_queries));
+        o.insert("n_excluded".into(), serde_json::json!(self.n_excluded));
+        serde_json::Value::Object(o)
+    }
+
     /// `R@K` for cut-off `k`, if it was requested.
     pub fn recall_at(&self, k: usize) -> Option<f64> {
         self.r_at_k.iter().find(|(kk, _)| *kk == k).map(|&(_, r)| r)

@@ -250,14 +250,9 @@ pub fn write_store(
     let side = sidecar_path(store);
     let json = serde_json::to_string_pretty(meta).expect("meta serialises") + "\n";
     for (path, data) in [(store.to_path_buf(), bytes), (side, json.into_bytes())] {
-        let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-        std::fs::write(&tmp, &data).map_err(|source| StoreError::Io {
-            path: tmp.clone(),
-            source,
-        })?;
-        std::fs::rename(&tmp, &path).map_err(|source| StoreError::Io {
-            path: path.clone(),
-            source,
+        epirank_fs::write_atomic(&path, &data).map_err(|e| StoreError::Io {
+            path: e.path,
+            source: e.source,
         })?;
     }
     Ok(())

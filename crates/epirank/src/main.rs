@@ -5,17 +5,8 @@
 
 mod cmd;
 mod device;
-mod optim;
-mod output;
-mod run;
-mod train;
 
 use clap::{Parser, Subcommand};
-
-/// Tests that seed libtorch's global generator hold this lock, so parallel
-/// tests cannot interleave their draws.
-#[cfg(test)]
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 #[derive(Parser)]
 #[command(

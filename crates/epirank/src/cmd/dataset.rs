@@ -9,7 +9,7 @@ use epirank_data::co3d_retrieve::{build_co3d_retrieve, Co3dRetrieveOptions};
 use epirank_data::manifest::{count, dataset_info_json, to_jsonl, DATASET_INFO};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::output::{emit, write_atomic};
+use epirank_train::output::{emit, write_atomic};
 
 #[derive(Args)]
 pub struct DatasetArgs {

@@ -1,28 +1,16 @@
-//! `epirank demo`: the paper's claim end to end on 2 CPU cores, on cached
-//! frozen-backbone features. Generates a small synthetic CO3D-Retrieve,
-//! extracts the pretrained EfficientNet-Lite0 maps once, then runs four
-//! Table 1 rows with the `cpu` preset (`crate::cmd::experiment`): the
-//! pretrained global descriptor; a trained global head; an RRT trained
-//! without and with the Epipolar Loss (same budget, same seed), reranking
-//! each query's global top-K. Prints the table, writes `summary.json`,
-//! `table.md` and each row's `metrics.json`. Re-running reuses every stage
-//! already done (synth, manifests, caches, trained rows; an interrupted
-//! training resumes from its last epoch).
+//! `epirank demo`: synth → CO3D-Retrieve → frozen Lite0 features → the
+//! global rows and an RRT without/with the Epipolar Loss, through
+//! `epirank_train::experiment::demo` (resumable stage by stage).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
-use epirank_data::co3d_retrieve::{build_co3d_retrieve, Co3dRetrieveOptions};
-use epirank_data::synth::{self, SynthParams};
-use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::json;
+use epirank_train::experiment::{demo, DemoConfig};
+use epirank_train::output::emit;
 
-use crate::cmd::experiment::{run_row, table1_markdown, Method, PresetName, SettingData};
-use crate::cmd::synth::Bar;
 use crate::device::DeviceOpts;
-use crate::output::{emit, write_atomic};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -42,77 +30,21 @@ pub struct DemoArgs {
     device: DeviceOpts,
 }
 
-fn stage(name: &str) {
-    emit(&format!("== {name}\n"));
-}
-
 pub fn run(args: DemoArgs) -> Result<()> {
-    let t_all = Instant::now();
-    let out = &args.out;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-
-    stage("1/4 synthetic benchmark");
-    let params = SynthParams {
+    let t0 = Instant::now();
+    let out = args.out.clone();
+    let t = demo(&DemoConfig {
+        out: args.out,
         instances_per_category: args.instances_per_category,
         seed: args.seed,
-        ..SynthParams::default()
-    };
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("synth [{bar:30}] {pos}/{len} images {per_sec}")
-            .expect("template"),
-    );
-    let root = out.join("synth");
-    synth::generate(&params, &root, &Bar(bar.clone()))?;
-    bar.finish_and_clear();
-
-    stage("2/4 CO3D-Retrieve manifests");
-    let ret = out.join("retrieve");
-    if !ret.join("test.jsonl").is_file() {
-        build_co3d_retrieve(
-            &root,
-            &ret,
-            &Co3dRetrieveOptions {
-                seed: args.seed,
-                categories: vec![],
-            },
-            &mut |_, _| {},
-        )?;
-    }
-
-    stage("3/4 frozen EfficientNet-Lite0 features (extracted once)");
-    let sd = SettingData::load(&ret, &out.join("cache"), false, &args.device)?;
-
-    stage("4/4 Table 1 rows on the cached features (cpu preset)");
-    let mut preset = PresetName::Cpu.preset();
-    if let Some(e) = args.rrt_epochs {
-        preset.rrt.epochs = e;
-    }
-    let group = out.join("rows").join(format!("seed-{}", args.seed));
-    let mut rows = Vec::new();
-    for m in [
-        Method::GlobalPretrained,
-        Method::GlobalTrained,
-        Method::RrtFrozen,
-        Method::RrtEpi,
-    ] {
-        let mut r = run_row(&sd, &preset, m, args.seed, &group)?;
-        if m == Method::GlobalPretrained {
-            r["wall_s"] = json!(r["wall_s"].as_f64().unwrap_or(0.0) + sd.extract_s);
-        }
-        rows.push(r);
-    }
-    let summary = json!({ "rows": rows, "preset": preset.name });
-    write_atomic(
-        &out.join("summary.json"),
-        (serde_json::to_string_pretty(&summary)? + "\n").as_bytes(),
-    )?;
-    let t = table1_markdown(&rows, &["full"], 1);
-    write_atomic(&out.join("table.md"), t.as_bytes())?;
+        rrt_epochs: args.rrt_epochs,
+        device: args.device.resolve()?,
+    })?;
     emit(&format!(
         "\n{t}\nresults: {}/summary.json, {}/table.md ({:.0} s in all)\n",
         out.display(),
         out.display(),
-        t_all.elapsed().as_secs_f64()
+        t0.elapsed().as_secs_f64()
     ));
     Ok(())
 }

@@ -21,7 +21,7 @@ use epirank_retrieval::{
 };
 use serde_json::{json, Value};
 
-use crate::output::{emit, write_atomic};
+use epirank_train::output::{emit, write_atomic};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -146,18 +146,6 @@ fn read_rankings(path: &Path, m: &Manifest, idx: &[usize]) -> Result<Vec<Vec<u32
     Ok(out.into_iter().map(|r| r.expect("checked above")).collect())
 }
 
-/// The table row and JSON of a metrics set, in percent.
-pub fn metrics_json(m: &Metrics) -> Value {
-    let mut o = serde_json::Map::new();
-    for &(k, r) in &m.r_at_k {
-        o.insert(format!("R@{k}"), json!(100.0 * r));
-    }
-    o.insert("mAP".into(), json!(100.0 * m.map));
-    o.insert("n_queries".into(), json!(m.n_queries));
-    o.insert("n_excluded".into(), json!(m.n_excluded));
-    Value::Object(o)
-}
-
 fn table(rows: &[(String, &Metrics)]) -> String {
     let ks: Vec<usize> = rows
         .first()
@@ -239,10 +227,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     for c in &per_cat {
         if let Some(mm) = &c.metrics {
             rows.push((cat_label[&c.category].to_string(), mm));
-            cat_json.insert(cat_label[&c.category].to_string(), metrics_json(mm));
+            cat_json.insert(cat_label[&c.category].to_string(), mm.to_json());
         }
     }
-    let mut out = metrics_json(&overall);
+    let mut out = overall.to_json();
     out["source"] = source;
     out["manifest"] = json!(args.manifest);
     out["manifest_hash"] = json!(m.hash);

@@ -19,7 +19,7 @@ use epirank_geometry::{
 use image::{Rgb, RgbImage};
 use serde_json::json;
 
-use crate::output::{emit, write_atomic};
+use epirank_train::output::{emit, write_atomic};
 
 #[derive(Args)]
 pub struct GeometryArgs {

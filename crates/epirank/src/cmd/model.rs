@@ -17,7 +17,7 @@ use epirank_model::weights::{load_tensors_strict, read_tensors, write_named_atom
 use tch::{nn, Tensor};
 
 use crate::device::DeviceOpts;
-use crate::output::emit;
+use epirank_train::output::emit;
 
 #[derive(Args)]
 pub struct ModelArgs {

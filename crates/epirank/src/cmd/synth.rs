@@ -12,10 +12,10 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use epirank_data::synth::{self, check::check_dataset, sheet, Difficulty, Progress, SynthParams};
+use epirank_data::synth::{self, check::check_dataset, sheet, Difficulty, SynthParams};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::output::emit;
+use epirank_train::output::{emit, Bar};
 
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
@@ -99,18 +99,6 @@ enum SynthCommand {
         #[arg(long, default_value_t = 128)]
         tile: u32,
     },
-}
-
-/// An indicatif progress bar over frames.
-pub struct Bar(pub ProgressBar);
-
-impl Progress for Bar {
-    fn start(&self, total: u64) {
-        self.0.set_length(total);
-    }
-    fn advance(&self, n: u64) {
-        self.0.inc(n);
-    }
 }
 
 pub fn run(args: SynthArgs) -> Result<()> {

@@ -32,7 +32,7 @@ use serde_json::{json, Value};
 use tch::Tensor;
 
 use crate::optim::{OptimSpec, Optimizer};
-use crate::output::write_atomic;
+use crate::output::{emit, write_atomic};
 
 /// The random generator of one epoch: a pure function of `(seed, epoch)`.
 pub fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
@@ -247,22 +247,18 @@ pub fn fit<T: Task>(
 ) -> Result<FitOutcome> {
     let mut opt = Optimizer::new(&model.vs, &spec.trainable, spec.optim.clone())?;
     let state = run.read_state()?;
-    let mut start = 0;
-    if let Some(st) = state.as_ref().filter(|s| s.epochs_done > 0) {
-        let ck = run.dir.join(&st.checkpoint);
-        let t = epirank_model::weights::read_tensors(&ck)
-            .with_context(|| format!("resuming from {}", ck.display()))?;
-        opt.load_checkpoint(&t)
-            .with_context(|| format!("resuming from {}", ck.display()))?;
-        start = st.epochs_done;
-        if st.finished && run.model_path().is_file() {
+    let start = match resume(run, &mut opt, state.as_ref())? {
+        Resume::Finished(done) => {
             model.vs.unfreeze();
             return Ok(FitOutcome {
-                resumed_from: start,
+                resumed_from: done,
                 finished: true,
             });
         }
-        crate::output::emit(&format!(
+        Resume::From(start) => start,
+    };
+    if start > 0 {
+        emit(&format!(
             "{label}: resuming {} after epoch {start}/{}\n",
             run.dir.display(),
             spec.epochs
@@ -278,105 +274,8 @@ pub fn fit<T: Task>(
                 finished: false,
             });
         }
-        let te = Instant::now();
-        let mut rng = epoch_rng(spec.seed, epoch);
-        tch::manual_seed((spec.seed as i64).wrapping_mul(1_000_003) + epoch as i64);
-        let batches = task.batches(epoch, &mut rng)?;
-        let bar = ProgressBar::new(batches.len() as u64).with_style(
-            ProgressStyle::with_template(
-                "{prefix} epoch {msg:.dim} [{bar:25}] step {pos}/{len} {wide_msg}",
-            )
-            .expect("template")
-            .progress_chars("=> "),
-        );
-        let bar = bar.with_prefix(format!("{label} {}/{}", epoch + 1, spec.epochs));
-        let mut sums: Vec<(&'static str, f64)> = Vec::new();
-        let mut steps = 0usize;
-        let mut lr = 0.0;
-        for batch in batches {
-            lr = task
-                .lr_override(epoch)
-                .unwrap_or_else(|| spec.optim.lr_at(epoch, opt.steps as usize));
-            let sl = task.loss(model, batch, epoch, &mut rng)?;
-            let v = sl.loss.double_value(&[]);
-            if !v.is_finite() || sl.terms.iter().any(|(_, t)| !t.is_finite()) {
-                bar.abandon();
-                let kept = match run.read_state()? {
-                    Some(s) => format!("the last good checkpoint is {}", s.checkpoint),
-                    None => "no epoch had finished, so there is no checkpoint".into(),
-                };
-                bail!(
-                    "{label}: non-finite loss at epoch {} step {} ({:?}); stopping — {kept}. Lower the learning rate or λ.",
-                    epoch + 1,
-                    steps + 1,
-                    sl.terms
-                );
-            }
-            opt.zero_grad();
-            sl.loss.backward();
-            opt.clip();
-            opt.step(lr);
-            if sums.is_empty() {
-                sums = sl.terms.iter().map(|(k, _)| (*k, 0.0)).collect();
-            }
-            for (s, (_, t)) in sums.iter_mut().zip(&sl.terms) {
-                s.1 += t;
-            }
-            steps += 1;
-            bar.inc(1);
-            let terms: Vec<String> = sl
-                .terms
-                .iter()
-                .map(|(k, t)| format!("{k} {t:.4}"))
-                .collect();
-            bar.set_message(format!("{} lr {lr:.2e}", terms.join(" ")));
-        }
-        bar.finish_and_clear();
-        let mut rec = json!({
-            "epoch": epoch,
-            "steps": steps,
-            "global_step": opt.steps,
-            "lr": lr,
-            "wall_s": te.elapsed().as_secs_f64(),
-        });
-        for (k, s) in &sums {
-            rec[*k] = json!(s / steps.max(1) as f64);
-        }
-        let ck = run.ckpt(epoch);
-        epirank_model::weights::write_named_atomic(&opt.checkpoint_tensors(), &ck)?;
-        run.append_log(&rec)?;
-        let finished = epoch + 1 == spec.epochs;
-        run.write_state(&State {
-            epochs_done: epoch + 1,
-            checkpoint: rel(&run.dir, &ck),
-            finished: false,
-        })?;
-        // Keep the last two checkpoints.
-        if epoch >= 2 {
-            std::fs::remove_file(run.ckpt(epoch - 2)).ok();
-        }
-        crate::output::emit(&format!(
-            "{label} epoch {}/{}: {} ({:.0} s)\n",
-            epoch + 1,
-            spec.epochs,
-            sums.iter()
-                .map(|(k, s)| format!("{k} {:.4}", s / steps.max(1) as f64))
-                .collect::<Vec<_>>()
-                .join(", "),
-            te.elapsed().as_secs_f64()
-        ));
-        if finished {
-            let log = run.log()?;
-            model.save(
-                &run.model_path(),
-                json!({"run": run.dir, "epochs": spec.epochs, "log": log}),
-            )?;
-            run.write_state(&State {
-                epochs_done: epoch + 1,
-                checkpoint: rel(&run.dir, &ck),
-                finished: true,
-            })?;
-        }
+        let stats = train_epoch(run, model, task, &mut opt, spec, epoch, label)?;
+        record_epoch(run, model, &opt, spec, epoch, &stats, label)?;
         new_epochs += 1;
     }
     if new_epochs == 0 {
@@ -397,6 +296,178 @@ pub fn fit<T: Task>(
         resumed_from: start,
         finished: true,
     })
+}
+
+/// Where a run folder's training starts.
+enum Resume {
+    /// The run had finished after this many epochs; nothing to train.
+    Finished(usize),
+    /// Train from this epoch (0: a fresh run).
+    From(usize),
+}
+
+/// Restores the optimiser (moments, step count, and through it the trained
+/// variables) from the last complete checkpoint named by `state`.
+fn resume(run: &RunDir, opt: &mut Optimizer, state: Option<&State>) -> Result<Resume> {
+    let Some(st) = state.filter(|s| s.epochs_done > 0) else {
+        return Ok(Resume::From(0));
+    };
+    let ck = run.dir.join(&st.checkpoint);
+    let t = epirank_model::weights::read_tensors(&ck)
+        .with_context(|| format!("resuming from {}", ck.display()))?;
+    opt.load_checkpoint(&t)
+        .with_context(|| format!("resuming from {}", ck.display()))?;
+    if st.finished && run.model_path().is_file() {
+        return Ok(Resume::Finished(st.epochs_done));
+    }
+    Ok(Resume::From(st.epochs_done))
+}
+
+/// What one epoch did: the mean of each loss term, steps, the last rate.
+struct EpochStats {
+    means: Vec<(&'static str, f64)>,
+    steps: usize,
+    lr: f64,
+    wall_s: f64,
+}
+
+/// One epoch of optimisation with its progress bar; a non-finite loss
+/// stops the run, naming the last good checkpoint.
+fn train_epoch<T: Task>(
+    run: &RunDir,
+    model: &mut RetrievalModel,
+    task: &mut T,
+    opt: &mut Optimizer,
+    spec: &FitSpec,
+    epoch: usize,
+    label: &str,
+) -> Result<EpochStats> {
+    let te = Instant::now();
+    let mut rng = epoch_rng(spec.seed, epoch);
+    tch::manual_seed((spec.seed as i64).wrapping_mul(1_000_003) + epoch as i64);
+    let batches = task.batches(epoch, &mut rng)?;
+    let bar = ProgressBar::new(batches.len() as u64).with_style(
+        ProgressStyle::with_template(
+            "{prefix} epoch {msg:.dim} [{bar:25}] step {pos}/{len} {wide_msg}",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
+    let bar = bar.with_prefix(format!("{label} {}/{}", epoch + 1, spec.epochs));
+    let mut sums: Vec<(&'static str, f64)> = Vec::new();
+    let mut steps = 0usize;
+    let mut lr = 0.0;
+    for batch in batches {
+        lr = task
+            .lr_override(epoch)
+            .unwrap_or_else(|| spec.optim.lr_at(epoch, opt.steps as usize));
+        let sl = task.loss(model, batch, epoch, &mut rng)?;
+        let v = sl.loss.double_value(&[]);
+        if !v.is_finite() || sl.terms.iter().any(|(_, t)| !t.is_finite()) {
+            bar.abandon();
+            let kept = match run.read_state()? {
+                Some(s) => format!("the last good checkpoint is {}", s.checkpoint),
+                None => "no epoch had finished, so there is no checkpoint".into(),
+            };
+            bail!(
+                "{label}: non-finite loss at epoch {} step {} ({:?}); stopping — {kept}. Lower the learning rate or λ.",
+                epoch + 1,
+                steps + 1,
+                sl.terms
+            );
+        }
+        opt.zero_grad();
+        sl.loss.backward();
+        opt.clip();
+        opt.step(lr);
+        if sums.is_empty() {
+            sums = sl.terms.iter().map(|(k, _)| (*k, 0.0)).collect();
+        }
+        for (s, (_, t)) in sums.iter_mut().zip(&sl.terms) {
+            s.1 += t;
+        }
+        steps += 1;
+        bar.inc(1);
+        let terms: Vec<String> = sl
+            .terms
+            .iter()
+            .map(|(k, t)| format!("{k} {t:.4}"))
+            .collect();
+        bar.set_message(format!("{} lr {lr:.2e}", terms.join(" ")));
+    }
+    bar.finish_and_clear();
+    let means = sums
+        .into_iter()
+        .map(|(k, s)| (k, s / steps.max(1) as f64))
+        .collect();
+    Ok(EpochStats {
+        means,
+        steps,
+        lr,
+        wall_s: te.elapsed().as_secs_f64(),
+    })
+}
+
+/// Makes a finished epoch durable, in the order that keeps the folder
+/// consistent at every point: checkpoint, log line, `state.json`; then the
+/// final model (and a finished state) after the last epoch.
+fn record_epoch(
+    run: &RunDir,
+    model: &RetrievalModel,
+    opt: &Optimizer,
+    spec: &FitSpec,
+    epoch: usize,
+    stats: &EpochStats,
+    label: &str,
+) -> Result<()> {
+    let mut rec = json!({
+        "epoch": epoch,
+        "steps": stats.steps,
+        "global_step": opt.steps,
+        "lr": stats.lr,
+        "wall_s": stats.wall_s,
+    });
+    for (k, m) in &stats.means {
+        rec[*k] = json!(m);
+    }
+    let ck = run.ckpt(epoch);
+    epirank_model::weights::write_named_atomic(&opt.checkpoint_tensors(), &ck)?;
+    run.append_log(&rec)?;
+    let finished = epoch + 1 == spec.epochs;
+    run.write_state(&State {
+        epochs_done: epoch + 1,
+        checkpoint: rel(&run.dir, &ck),
+        finished: false,
+    })?;
+    // Keep the last two checkpoints.
+    if epoch >= 2 {
+        std::fs::remove_file(run.ckpt(epoch - 2)).ok();
+    }
+    emit(&format!(
+        "{label} epoch {}/{}: {} ({:.0} s)\n",
+        epoch + 1,
+        spec.epochs,
+        stats
+            .means
+            .iter()
+            .map(|(k, m)| format!("{k} {m:.4}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        stats.wall_s
+    ));
+    if finished {
+        let log = run.log()?;
+        model.save(
+            &run.model_path(),
+            json!({"run": run.dir, "epochs": spec.epochs, "log": log}),
+        )?;
+        run.write_state(&State {
+            epochs_done: epoch + 1,
+            checkpoint: rel(&run.dir, &ck),
+            finished: true,
+        })?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

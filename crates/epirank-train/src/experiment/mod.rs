@@ -1,0 +1,42 @@
+//! Experiment runners: the paper's Table 1 and the demo's rows, on the
+//! same code. `epirank experiment table1`, `epirank train global|rerank`
+//! and `epirank demo` are thin wrappers over this module.
+//!
+//! Rows (paper Table 1; `summary.json` names):
+//! - `global-pretrained`: the frozen ImageNet backbone's pooled map;
+//! - `global-trained`: the global head trained with the contrastive loss;
+//! - `rrt-frozen`: RRT + local head on the frozen backbone (cached maps);
+//! - `rrt-finetune`: from `rrt-frozen`, backbone + local head + RRT on
+//!   augmented images, guides following each crop and flip;
+//! - `rrt-epe-oracle`: RRT with the Epipolar Positional Encoding of the true
+//!   F for matching pairs and a random F otherwise, at training and at test
+//!   time — an oracle upper bound, not the paper's EPE row;
+//! - `rrt-epi`, `rrt-maxepi`: RRT with λ·L_EPI or λ·L_MaxEPI.
+//!
+//! Every RRT row reranks the same candidate lists (the global top-K of the
+//! row group's `global-trained` model) and the frozen-backbone RRT rows
+//! have equal budgets (epochs, batch, optimiser).
+//!
+//! Data flow: a CO3D-Retrieve folder ([`SettingData`]: manifests and their
+//! frozen caches) → one run folder per row ([`run_row`]: trained model,
+//! `metrics.json`) → `summary.json` and `table1.md` ([`table1`],
+//! [`table1_markdown`]).
+
+mod data;
+mod demo;
+mod preset;
+mod rows;
+mod stage;
+mod table;
+
+pub use data::SettingData;
+pub use demo::{demo, DemoConfig};
+pub use preset::{Preset, PresetName};
+pub use rows::{global_model, rrt_model, run_row, Method};
+pub use stage::{
+    method_name, model_of, rerank_config, train_global, train_rerank, StageOutcome, StageRun,
+};
+pub use table::{table1, table1_markdown, Setting, Table1Config};
+
+/// Recall levels of every table.
+pub const KS: [usize; 3] = [1, 10, 50];

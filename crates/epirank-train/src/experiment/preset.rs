@@ -1,0 +1,169 @@
+//! Training presets: the paper's recipes (Appendix C; the official RRT SOP
+//! config) and the `cpu` preset sized for 2 CPU cores.
+
+use serde::Serialize;
+
+use crate::global::GlobalConfig;
+use crate::optim::{OptimSpec, Rule};
+use crate::rerank::{EpiLoss, RerankConfig, Stage};
+use epirank_geometry::GuideRule;
+
+/// Everything a Table 1 run trains with.
+#[derive(Debug, Clone, Serialize)]
+pub struct Preset {
+    pub name: String,
+    pub global: GlobalConfig,
+    /// The frozen-backbone RRT (no epipolar term; the rows set it).
+    pub rrt: RerankConfig,
+    /// The finetune stage from the frozen RRT.
+    pub finetune: RerankConfig,
+    /// Candidates reranked per query.
+    pub k: usize,
+    /// Held-out matching pairs for the attention–epipolar agreement.
+    pub agreement_pairs: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum PresetName {
+    /// Appendix C: global Adam 1e-4 ×0.1/20 epochs, 50 epochs; RRT SGD 5e-5
+    /// ×0.1 over 40 epochs; with L_EPI 20 + 20 epochs at 1e-6.
+    PaperCo3d,
+    /// The RRT recipe for SOP: SGD Nesterov 0.9, lr 1e-3, wd 4e-4; L_EPI 40
+    /// epochs at a constant 1e-4.
+    PaperSop,
+    /// Small and fast for 2 CPU cores (the demo and the README's Table 1).
+    Cpu,
+}
+
+fn sgd(lr: f64, wd: f64, decay_every: usize) -> OptimSpec {
+    OptimSpec {
+        rule: Rule::SGD_NESTEROV,
+        lr,
+        weight_decay: wd,
+        warmup_steps: 0,
+        decay_every,
+        gamma: if decay_every > 0 { 0.1 } else { 1.0 },
+        smooth_decay: true,
+        clip_norm: None,
+    }
+}
+
+fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
+    RerankConfig {
+        stage: Stage::Frozen,
+        epochs,
+        batch,
+        optim,
+        hard_negative_k: 100,
+        epi: EpiLoss::None,
+        lambda: 1.0,
+        epi_from_epoch: 0,
+        epi_lr: None,
+        epe: false,
+        guide: GuideRule::Band,
+        max_steps_per_epoch: None,
+    }
+}
+
+impl PresetName {
+    pub fn preset(self) -> Preset {
+        match self {
+            PresetName::PaperCo3d => {
+                let rrt = RerankConfig {
+                    epi_from_epoch: 20,
+                    epi_lr: Some(1e-6),
+                    ..rrt_base(40, 32, sgd(5e-5, 4e-4, 40))
+                };
+                Preset {
+                    name: "paper-co3d".into(),
+                    global: GlobalConfig {
+                        epochs: 50,
+                        instances_per_batch: 400,
+                        optim: OptimSpec {
+                            rule: Rule::ADAM,
+                            lr: 1e-4,
+                            weight_decay: 0.0,
+                            warmup_steps: 0,
+                            decay_every: 20,
+                            gamma: 0.1,
+                            smooth_decay: true,
+                            clip_norm: None,
+                        },
+                    },
+                    finetune: RerankConfig {
+                        stage: Stage::Finetune,
+                        ..rrt.clone()
+                    },
+                    rrt,
+                    k: 100,
+                    agreement_pairs: 500,
+                }
+            }
+            PresetName::PaperSop => {
+                let rrt = RerankConfig {
+                    epi_from_epoch: 0,
+                    epi_lr: Some(1e-4),
+                    ..rrt_base(100, 32, sgd(1e-3, 4e-4, 0))
+                };
+                Preset {
+                    name: "paper-sop".into(),
+                    global: GlobalConfig {
+                        epochs: 100,
+                        instances_per_batch: 400,
+                        optim: sgd(1e-3, 4e-4, 0),
+                    },
+                    finetune: RerankConfig {
+                        stage: Stage::Finetune,
+                        ..rrt.clone()
+                    },
+                    rrt,
+                    k: 100,
+                    agreement_pairs: 500,
+                }
+            }
+            PresetName::Cpu => {
+                // Found by a probe on the demo's caches: post-norm RRT needs a
+                // short warm-up and clipping (Adam 1e-3 without them
+                // collapses to a constant logit; 3e-4 without warm-up stalls
+                // at chance for most of the budget).
+                let adam = |lr: f64, warmup: usize, decay_every: usize| OptimSpec {
+                    rule: Rule::ADAM,
+                    lr,
+                    weight_decay: 0.0,
+                    warmup_steps: warmup,
+                    decay_every,
+                    gamma: if decay_every > 0 { 0.1 } else { 1.0 },
+                    smooth_decay: true,
+                    clip_norm: Some(1.0),
+                };
+                let rrt = RerankConfig {
+                    lambda: 2e-4,
+                    ..rrt_base(5, 16, adam(3e-4, 40, 5))
+                };
+                Preset {
+                    name: "cpu".into(),
+                    global: GlobalConfig {
+                        epochs: 60,
+                        instances_per_batch: 32,
+                        optim: OptimSpec {
+                            clip_norm: None,
+                            ..adam(1e-3, 0, 0)
+                        },
+                    },
+                    finetune: RerankConfig {
+                        stage: Stage::Finetune,
+                        epochs: 1,
+                        batch: 8,
+                        max_steps_per_epoch: Some(20),
+                        optim: adam(1e-5, 0, 0),
+                        ..rrt.clone()
+                    },
+                    rrt,
+                    k: 10,
+                    agreement_pairs: 200,
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,344 @@
+//! One Table 1 row of one seed: train it (in a resumable run folder, or
+//! read the finished one back) and evaluate it into `metrics.json`.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use epirank_model::model::{ModelConfig, RetrievalModel};
+use epirank_retrieval::Metrics;
+use serde::Serialize;
+use serde_json::{json, Value};
+use tch::Device;
+
+use super::{Preset, SettingData, KS};
+use crate::cache::{finetuned_test_cache, normalization};
+use crate::evaluate::{attention_agreement, evaluate_reranking};
+use crate::extract::lite0_weights;
+use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
+use crate::output::{emit, write_json};
+use crate::rerank::{trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, Stage};
+use crate::run::{fit, FitSpec, RunDir};
+
+/// The rows of Table 1, in the paper's order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    GlobalPretrained,
+    GlobalTrained,
+    RrtFrozen,
+    RrtFinetune,
+    RrtEpeOracle,
+    RrtEpi,
+    RrtMaxepi,
+}
+
+impl Method {
+    pub const ALL: [Method; 7] = [
+        Method::GlobalPretrained,
+        Method::GlobalTrained,
+        Method::RrtFrozen,
+        Method::RrtFinetune,
+        Method::RrtEpeOracle,
+        Method::RrtEpi,
+        Method::RrtMaxepi,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::GlobalPretrained => "global-pretrained",
+            Method::GlobalTrained => "global-trained",
+            Method::RrtFrozen => "rrt-frozen",
+            Method::RrtFinetune => "rrt-finetune",
+            Method::RrtEpeOracle => "rrt-epe-oracle",
+            Method::RrtEpi => "rrt-epi",
+            Method::RrtMaxepi => "rrt-maxepi",
+        }
+    }
+
+    /// The label of the paper's Table 1 row.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::GlobalPretrained => "Lite0 (pretrained, global)",
+            Method::GlobalTrained => "Lite0 (trained, global)",
+            Method::RrtFrozen => "RRT + Lite0 (frozen)",
+            Method::RrtFinetune => "RRT + Lite0 (finetune)",
+            Method::RrtEpeOracle => "RRT w/ EPE (oracle F, upper bound)",
+            Method::RrtEpi => "RRT w/ Epipolar Loss",
+            Method::RrtMaxepi => "RRT w/ Max-Epipolar Loss",
+        }
+    }
+
+    /// The RRT configuration of this row from the preset's.
+    pub fn rrt_config(self, p: &Preset) -> Option<RerankConfig> {
+        let base = p.rrt.clone();
+        let plain = RerankConfig {
+            epi_from_epoch: 0,
+            epi_lr: None,
+            ..base.clone()
+        };
+        match self {
+            Method::GlobalPretrained | Method::GlobalTrained => None,
+            Method::RrtFrozen => Some(plain),
+            Method::RrtFinetune => Some(RerankConfig {
+                epi_from_epoch: 0,
+                epi_lr: None,
+                ..p.finetune.clone()
+            }),
+            Method::RrtEpeOracle => Some(RerankConfig { epe: true, ..plain }),
+            Method::RrtEpi => Some(RerankConfig {
+                epi: EpiLoss::Epi,
+                ..base
+            }),
+            Method::RrtMaxepi => Some(RerankConfig {
+                epi: EpiLoss::MaxEpi,
+                ..base
+            }),
+        }
+    }
+}
+
+/// One row's result in the `summary.json` schema.
+fn row_json(
+    method: Method,
+    setting: &str,
+    seed: u64,
+    m: &Metrics,
+    agreement: Option<(f64, f64)>,
+    wall: f64,
+) -> Value {
+    let mut r = m.to_json();
+    r["method"] = json!(method.name());
+    r["setting"] = json!(setting);
+    r["seed"] = json!(seed);
+    r["epipolar_agreement"] = json!(agreement.map(|a| 100.0 * a.0));
+    r["chance_agreement"] = json!(agreement.map(|a| 100.0 * a.1));
+    r["wall_s"] = json!(wall);
+    r
+}
+
+/// Seconds of training recorded in a run's log (survives resumes).
+pub(crate) fn logged_seconds(run: &RunDir) -> f64 {
+    run.log()
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|r| r["wall_s"].as_f64())
+        .sum()
+}
+
+/// Trains (or resumes, or loads) the global head of a row group.
+pub fn global_model(
+    sd: &SettingData,
+    preset: &Preset,
+    cfg: &GlobalConfig,
+    seed: u64,
+    dir: &Path,
+    stop_after: Option<usize>,
+) -> Result<(RetrievalModel, RunDir)> {
+    let run = RunDir::open(
+        dir,
+        &json!({
+            "stage": "global",
+            "preset": preset.name,
+            "config": cfg,
+            "seed": seed,
+            "data": sd.describe(),
+        }),
+    )?;
+    tch::manual_seed(seed as i64);
+    let mut m = RetrievalModel::new(ModelConfig::default(), sd.device());
+    m.load_backbone(&lite0_weights()?)?;
+    let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?;
+    let spec = FitSpec {
+        epochs: cfg.epochs,
+        seed,
+        optim: cfg.optim.clone(),
+        trainable: vec!["remap.".into()],
+        stop_after,
+    };
+    fit(
+        &run,
+        &mut m,
+        &mut task,
+        &spec,
+        &format!("global-trained {} seed {seed}", sd.setting),
+    )?;
+    Ok((m, run))
+}
+
+/// Trains (or resumes, or loads) an RRT stage from `init`.
+#[allow(clippy::too_many_arguments)]
+pub fn rrt_model(
+    sd: &SettingData,
+    preset: &Preset,
+    cfg: &RerankConfig,
+    init: &Path,
+    global_train: &tch::Tensor,
+    seed: u64,
+    dir: &Path,
+    label: &str,
+    stop_after: Option<usize>,
+) -> Result<(RetrievalModel, RunDir)> {
+    let run = RunDir::open(
+        dir,
+        &json!({
+            "stage": "rerank",
+            "preset": preset.name,
+            "config": cfg,
+            "init": init,
+            "seed": seed,
+            "data": sd.describe(),
+        }),
+    )?;
+    tch::manual_seed(seed as i64);
+    let mut m = RetrievalModel::load(init, sd.device())
+        .with_context(|| format!("loading the initial model {}", init.display()))?;
+    let images = (cfg.stage == Stage::Finetune).then(|| ImageSource {
+        manifest: &sd.train_manifest,
+        masked: sd.masked,
+        norm: normalization(m.config.backbone),
+        size: m.config.image_size,
+    });
+    let mut task = RerankTask::new(cfg.clone(), &sd.train, global_train, images)?;
+    let spec = FitSpec {
+        epochs: cfg.epochs,
+        seed,
+        optim: cfg.optim.clone(),
+        trainable: trainable(cfg.stage),
+        stop_after,
+    };
+    fit(&run, &mut m, &mut task, &spec, label)?;
+    Ok((m, run))
+}
+
+/// Runs (or reads back) one row of one seed; writes `<dir>/metrics.json`.
+pub fn run_row(
+    sd: &SettingData,
+    preset: &Preset,
+    method: Method,
+    seed: u64,
+    group: &Path,
+) -> Result<Value> {
+    let dir = group.join(method.name());
+    let done = dir.join("metrics.json");
+    if done.is_file() {
+        let text = std::fs::read_to_string(&done)?;
+        return serde_json::from_str(&text)
+            .with_context(|| format!("{}: malformed; delete it to redo the row", done.display()));
+    }
+    emit(&format!(
+        "== {} · {} · seed {seed}\n",
+        method.name(),
+        sd.setting
+    ));
+    let t0 = Instant::now();
+    let row = match method {
+        Method::GlobalPretrained => {
+            let pre = epirank_retrieval::store::read_global(&sd.test_store)?;
+            let m =
+                epirank_retrieval::evaluate_descriptors(&pre.data, pre.dim, &sd.test.labels, &KS)?;
+            row_json(
+                method,
+                sd.setting,
+                seed,
+                &m,
+                None,
+                t0.elapsed().as_secs_f64(),
+            )
+        }
+        Method::GlobalTrained => {
+            let (m, run) = global_model(sd, preset, &preset.global, seed, &dir.join("run"), None)?;
+            let g = global_descriptors(&m, &sd.test);
+            let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
+            let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &sd.test.labels, &KS)?;
+            let wall = logged_seconds(&run) + t0.elapsed().as_secs_f64();
+            row_json(method, sd.setting, seed, &met, None, wall)
+        }
+        _ => {
+            let cfg = method.rrt_config(preset).expect("an RRT row");
+            let gpath = group.join(Method::GlobalTrained.name()).join("run");
+            let (gm, _) = global_model(sd, preset, &preset.global, seed, &gpath, None)?;
+            let (gtrain, gtest) = (
+                global_descriptors(&gm, &sd.train),
+                global_descriptors(&gm, &sd.test),
+            );
+            let init = if method == Method::RrtFinetune {
+                // From the frozen row's model (trained first if needed).
+                let fcfg = Method::RrtFrozen.rrt_config(preset).expect("rrt");
+                let fdir = group.join(Method::RrtFrozen.name()).join("run");
+                let label = format!("rrt-frozen {} seed {seed}", sd.setting);
+                let (_, frun) = rrt_model(
+                    sd,
+                    preset,
+                    &fcfg,
+                    &RunDir::model_path_of(&gpath),
+                    &gtrain,
+                    seed,
+                    &fdir,
+                    &label,
+                    None,
+                )?;
+                frun.model_path()
+            } else {
+                RunDir::model_path_of(&gpath)
+            };
+            let label = format!("{} {} seed {seed}", method.name(), sd.setting);
+            let (m, run) = rrt_model(
+                sd,
+                preset,
+                &cfg,
+                &init,
+                &gtrain,
+                seed,
+                &dir.join("run"),
+                &label,
+                None,
+            )?;
+            let t1 = Instant::now();
+            let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
+            let test = finetuned.as_ref().unwrap_or(&sd.test);
+            let (_, rm) = evaluate_reranking(&m, test, &gtest, preset.k, &KS, cfg.epe, seed)?;
+            let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
+            let wall = logged_seconds(&run) + t1.elapsed().as_secs_f64();
+            row_json(method, sd.setting, seed, &rm, agree, wall)
+        }
+    };
+    std::fs::create_dir_all(&dir)?;
+    write_json(&done, &row)?;
+    Ok(row)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::PresetName;
+
+    #[test]
+    fn rows_have_equal_rrt_budgets() {
+        let p = PresetName::Cpu.preset();
+        let cfgs: Vec<RerankConfig> = [
+            Method::RrtFrozen,
+            Method::RrtEpeOracle,
+            Method::RrtEpi,
+            Method::RrtMaxepi,
+        ]
+        .iter()
+        .map(|m| m.rrt_config(&p).unwrap())
+        .collect();
+        for c in &cfgs {
+            assert_eq!(
+                (c.epochs, c.batch, &c.optim),
+                (cfgs[0].epochs, cfgs[0].batch, &cfgs[0].optim)
+            );
+            assert_eq!(c.stage, Stage::Frozen);
+        }
+        assert_eq!(cfgs[2].epi, EpiLoss::Epi);
+        assert_eq!(cfgs[3].epi, EpiLoss::MaxEpi);
+        assert!(cfgs[1].epe && !cfgs[0].epe);
+        assert_eq!(
+            Method::RrtFinetune.rrt_config(&p).unwrap().stage,
+            Stage::Finetune
+        );
+    }
+}

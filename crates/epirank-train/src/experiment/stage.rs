@@ -1,0 +1,168 @@
+//! One training stage on its own (`epirank train global|rerank`): train in
+//! a run folder (resumable), then evaluate it on the test split into
+//! `metrics.json` — the same functions as the Table 1 rows.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use epirank_model::model::RetrievalModel;
+use serde_json::{json, Value};
+use tch::Device;
+
+use super::{global_model, rrt_model, PresetName, SettingData, KS};
+use crate::cache::finetuned_test_cache;
+use crate::evaluate::{attention_agreement, evaluate_reranking};
+use crate::global::{global_descriptors, GlobalConfig};
+use crate::output::write_json;
+use crate::rerank::{EpiLoss, RerankConfig, Stage};
+use crate::run::RunDir;
+
+/// Where and on what a stage trains.
+#[derive(Debug, Clone)]
+pub struct StageRun {
+    /// Dataset folder from `epirank dataset co3d-retrieve`.
+    pub data: PathBuf,
+    /// Run folder; re-running on it resumes (or reports the finished run).
+    pub out: PathBuf,
+    /// Masked-background setting (Table 1).
+    pub masked: bool,
+    pub preset: PresetName,
+    pub seed: u64,
+    /// Frozen-feature caches (shared; names carry the manifest hash).
+    pub cache_dir: PathBuf,
+    /// Stop after this many new epochs, as an interruption would (tests).
+    pub stop_after_epochs: Option<usize>,
+    pub device: Device,
+}
+
+/// What a stage run ended with.
+pub enum StageOutcome {
+    /// Interrupted (`stop_after_epochs`); re-run to resume.
+    Stopped,
+    /// Finished and evaluated: the `metrics.json` written and its path.
+    Done(Value, PathBuf),
+}
+
+/// A model path from a run folder or a checkpoint path.
+pub fn model_of(p: &Path) -> PathBuf {
+    if p.is_dir() {
+        RunDir::model_path_of(p)
+    } else {
+        p.to_path_buf()
+    }
+}
+
+/// The RRT configuration of `stage` / `epi` / `epe` from the preset's,
+/// before any override (a run without an epipolar term has no two-stage
+/// schedule).
+pub fn rerank_config(
+    preset: PresetName,
+    stage: Stage,
+    epi: EpiLoss,
+    epe: bool,
+) -> Result<RerankConfig> {
+    if epe && epi != EpiLoss::None {
+        bail!("--epe and --epi are separate Table 1 rows; choose one");
+    }
+    let p = preset.preset();
+    let mut cfg = match stage {
+        Stage::Frozen => p.rrt,
+        Stage::Finetune => p.finetune,
+    };
+    cfg.epi = epi;
+    cfg.epe = epe;
+    if epi == EpiLoss::None {
+        cfg.epi_from_epoch = 0;
+        cfg.epi_lr = None;
+    }
+    Ok(cfg)
+}
+
+/// The Table 1 name of an RRT configuration.
+pub fn method_name(cfg: &RerankConfig) -> &'static str {
+    match (cfg.stage, cfg.epi, cfg.epe) {
+        (Stage::Finetune, _, _) => "rrt-finetune",
+        (_, _, true) => "rrt-epe-oracle",
+        (_, EpiLoss::Epi, _) => "rrt-epi",
+        (_, EpiLoss::MaxEpi, _) => "rrt-maxepi",
+        _ => "rrt-frozen",
+    }
+}
+
+/// Trains the global head with `cfg` and evaluates it.
+pub fn train_global(r: &StageRun, cfg: &GlobalConfig) -> Result<StageOutcome> {
+    let t0 = Instant::now();
+    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, r.device)?;
+    let preset = r.preset.preset();
+    let (m, run) = global_model(&sd, &preset, cfg, r.seed, &r.out, r.stop_after_epochs)?;
+    if !run.finished() {
+        return Ok(StageOutcome::Stopped);
+    }
+    let g = global_descriptors(&m, &sd.test);
+    let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
+    let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &sd.test.labels, &KS)?;
+    let mut v = met.to_json();
+    v["method"] = json!("global-trained");
+    v["setting"] = json!(sd.setting);
+    v["seed"] = json!(r.seed);
+    v["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    finish(&r.out, v)
+}
+
+/// Trains an RRT stage with `cfg` from `init` (default: the global model)
+/// and evaluates it reranking each test query's top `k` of the global
+/// model (a `train global` run folder or its checkpoint).
+pub fn train_rerank(
+    r: &StageRun,
+    cfg: &RerankConfig,
+    global: &Path,
+    init: Option<&Path>,
+    k: Option<usize>,
+) -> Result<StageOutcome> {
+    let t0 = Instant::now();
+    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, r.device)?;
+    let preset = r.preset.preset();
+    let gpath = model_of(global);
+    let gm = RetrievalModel::load(&gpath, sd.train.maps.device())?;
+    let (gtrain, gtest) = (
+        global_descriptors(&gm, &sd.train),
+        global_descriptors(&gm, &sd.test),
+    );
+    let init = init.map(model_of).unwrap_or(gpath);
+    let (m, run) = rrt_model(
+        &sd,
+        &preset,
+        cfg,
+        &init,
+        &gtrain,
+        r.seed,
+        &r.out,
+        "rerank",
+        r.stop_after_epochs,
+    )?;
+    if !run.finished() {
+        return Ok(StageOutcome::Stopped);
+    }
+    let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
+    let test = finetuned.as_ref().unwrap_or(&sd.test);
+    let k = k.unwrap_or(preset.k);
+    let (gmet, rmet) = evaluate_reranking(&m, test, &gtest, k, &KS, cfg.epe, r.seed)?;
+    let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, r.seed)?;
+    let mut v = rmet.to_json();
+    v["global"] = gmet.to_json();
+    v["method"] = json!(method_name(cfg));
+    v["setting"] = json!(sd.setting);
+    v["seed"] = json!(r.seed);
+    v["reranked"] = json!(k);
+    v["epipolar_agreement"] = json!(agree.map(|a| 100.0 * a.0));
+    v["chance_agreement"] = json!(agree.map(|a| 100.0 * a.1));
+    v["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    finish(&r.out, v)
+}
+
+fn finish(out: &Path, v: Value) -> Result<StageOutcome> {
+    let p = out.join("metrics.json");
+    write_json(&p, &v)?;
+    Ok(StageOutcome::Done(v, p))
+}

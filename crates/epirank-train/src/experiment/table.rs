@@ -1,0 +1,192 @@
+//! The Table 1 runner: rows × settings × seeds into one folder (resumable
+//! row by row), `summary.json` and the `table1.md` markdown table (mean ±
+//! std over seeds).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde_json::{json, Value};
+use tch::Device;
+
+use super::{run_row, Method, PresetName, SettingData};
+use crate::output::{write_atomic, write_json};
+
+/// The two settings of Table 1: full images, or backgrounds masked out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Setting {
+    Full,
+    Masked,
+}
+
+impl std::fmt::Display for Setting {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Setting::Full => "full",
+            Setting::Masked => "masked",
+        })
+    }
+}
+
+/// What `table1` runs.
+#[derive(Debug, Clone)]
+pub struct Table1Config {
+    /// Dataset folder from `epirank dataset co3d-retrieve` (train.jsonl, test.jsonl).
+    pub data: PathBuf,
+    /// Output folder (resumable row by row).
+    pub out: PathBuf,
+    /// Seeds 0..N.
+    pub seeds: u64,
+    pub preset: PresetName,
+    pub settings: Vec<Setting>,
+    /// Rows to run (empty: all).
+    pub methods: Vec<Method>,
+    /// Frozen-feature caches (shared between runs; names carry the manifest hash).
+    pub cache_dir: PathBuf,
+    pub device: Device,
+}
+
+/// Runs `methods` × `settings` × seeds into `out`; writes `summary.json`
+/// and `table1.md`; returns the table.
+pub fn table1(a: &Table1Config) -> Result<String> {
+    let t0 = Instant::now();
+    if a.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    let methods: Vec<Method> = if a.methods.is_empty() {
+        Method::ALL.to_vec()
+    } else {
+        Method::ALL
+            .into_iter()
+            .filter(|m| a.methods.contains(m))
+            .collect()
+    };
+    let preset = a.preset.preset();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    write_json(&a.out.join("preset.json"), &preset)?;
+    let mut rows = Vec::new();
+    let mut settings = Vec::new();
+    for st in &a.settings {
+        let masked = *st == Setting::Masked;
+        let sd = SettingData::load(&a.data, &a.cache_dir, masked, a.device)?;
+        settings.push(sd.setting);
+        for seed in 0..a.seeds {
+            let group = a.out.join(sd.setting).join(format!("seed-{seed}"));
+            for &m in &methods {
+                rows.push(run_row(&sd, &preset, m, seed, &group)?);
+            }
+        }
+    }
+    let summary = json!({
+        "rows": rows,
+        "preset": preset.name,
+        "data": a.data,
+        "seeds": a.seeds,
+        "invocation_s": t0.elapsed().as_secs_f64(),
+    });
+    write_json(&a.out.join("summary.json"), &summary)?;
+    let t = table1_markdown(&rows, &settings, a.seeds as usize);
+    write_atomic(&a.out.join("table1.md"), t.as_bytes())?;
+    Ok(t)
+}
+
+fn mean_std(v: &[f64]) -> (f64, Option<f64>) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let sd =
+        (v.len() > 1).then(|| (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt());
+    (m, sd)
+}
+
+fn fmt_cell(rows: &[&Value], key: &str, digits: usize) -> String {
+    let v: Vec<f64> = rows.iter().filter_map(|r| r[key].as_f64()).collect();
+    if v.is_empty() {
+        return "–".into();
+    }
+    match mean_std(&v) {
+        (m, Some(s)) => format!("{m:.digits$} ± {s:.digits$}"),
+        (m, None) => format!("{m:.digits$}"),
+    }
+}
+
+/// `table1.md`: one line per method, R@1/R@10/R@50/mAP per setting (mean ±
+/// std over seeds), attention on epipolar cells vs chance, wall time.
+pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> String {
+    let mut s = String::new();
+    s += "| Method |";
+    for st in settings {
+        s += &format!(" {st}: R@1 | R@10 | R@50 | mAP |");
+    }
+    for st in settings {
+        s += &format!(" {st}: on epipolar cells (chance) |");
+    }
+    s += " wall s |\n|---|";
+    for _ in settings {
+        s += "---|---|---|---|---|";
+    }
+    s += "---|\n";
+    for method in Method::ALL {
+        let mine: Vec<&Value> = rows
+            .iter()
+            .filter(|r| r["method"] == method.name())
+            .collect();
+        if mine.is_empty() {
+            continue;
+        }
+        s += &format!("| {} |", method.label());
+        let of = |st: &str| -> Vec<&Value> {
+            mine.iter()
+                .copied()
+                .filter(|r| r["setting"] == st)
+                .collect()
+        };
+        for st in settings {
+            for k in ["R@1", "R@10", "R@50", "mAP"] {
+                s += &format!(" {} |", fmt_cell(&of(st), k, 2));
+            }
+        }
+        for st in settings {
+            let r = of(st);
+            let a = fmt_cell(&r, "epipolar_agreement", 1);
+            let c = fmt_cell(&r, "chance_agreement", 1);
+            s += &if a == "–" {
+                " – |".to_string()
+            } else {
+                format!(" {a} ({c}) |")
+            };
+        }
+        let wall: f64 = mine.iter().filter_map(|r| r["wall_s"].as_f64()).sum();
+        s += &format!(" {wall:.0} |\n");
+    }
+    s += &if seeds == 1 {
+        "\nOne seed (no spread); metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings.\n".to_string()
+    } else {
+        format!("\nMean ± sample std over {seeds} seeds; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings and seeds.\n")
+    };
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_has_mean_and_std_per_setting() {
+        let r = |m: &str, st: &str, seed: u64, r1: f64| {
+            json!({"method": m, "setting": st, "seed": seed, "R@1": r1, "R@10": 90.0, "R@50": 99.0,
+                   "mAP": 50.0, "epipolar_agreement": null, "chance_agreement": null, "wall_s": 1.0})
+        };
+        let rows = vec![
+            r("global-trained", "full", 0, 80.0),
+            r("global-trained", "full", 1, 82.0),
+            r("global-trained", "masked", 0, 70.0),
+            r("global-trained", "masked", 1, 70.0),
+        ];
+        let t = table1_markdown(&rows, &["full", "masked"], 2);
+        let line = t.lines().find(|l| l.contains("trained, global")).unwrap();
+        assert!(line.contains("81.00 ± 1.41"), "{line}");
+        assert!(line.contains("70.00 ± 0.00"), "{line}");
+        assert!(!t.contains("RRT"), "rows without results are left out");
+    }
+}
