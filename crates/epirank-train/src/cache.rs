@@ -91,6 +91,25 @@ impl FeatureCache {
         self.labels.len()
     }
 
+    /// The images `ix` (in that order) as a cache of their own, with dense
+    /// labels renumbered from 0 in order of first appearance.
+    pub fn subset(&self, ix: &[usize]) -> FeatureCache {
+        let mut dense = std::collections::HashMap::new();
+        let labels = ix
+            .iter()
+            .map(|&i| {
+                let n = dense.len() as u32;
+                *dense.entry(self.labels[i]).or_insert(n)
+            })
+            .collect();
+        FeatureCache {
+            maps: self.maps.index_select(0, &index(ix, self.maps.device())),
+            labels,
+            cameras: ix.iter().map(|&i| self.cameras[i].clone()).collect(),
+            s: self.s,
+        }
+    }
+
     /// Whether the cache holds no image.
     pub fn is_empty(&self) -> bool {
         self.labels.is_empty()

@@ -6,6 +6,7 @@
 
 use anyhow::{Context, Result};
 use epirank_geometry::GuideRule;
+use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
 use epirank_model::model::RetrievalModel;
 use epirank_model::rrt::HeadReduction;
 use epirank_retrieval::{merge_reranked_scored, rank_by_scores, ranking_ranks, Metrics};
@@ -18,29 +19,114 @@ use tch::{Device, Kind, Tensor};
 use crate::cache::{instances_of, FeatureCache};
 use crate::rerank::{epe_angles, epe_batch, guides_of};
 
-/// Metrics of the global ranking, and of the ranking after the RRT
-/// rescored each query's global top-`k` (followed by the rest of the
-/// global ranking). With `epe_oracle` the RRT gets the EPE of the true F
-/// for candidates of the query's instance and of a random F otherwise — an
-/// oracle upper bound, not the paper's EPE row (its test-time F needs a
-/// pseudo-geometry estimator).
-pub fn evaluate_reranking(
+/// Each query's global ranking and the RRT's logits for its global top-k:
+/// everything the pure and the fused reranked rankings are made of.
+pub struct Rescored {
+    /// Per query: the full global ranking (itself excluded).
+    pub global: Vec<Vec<u32>>,
+    /// Per query: global similarity and RRT logit of each of its top-k, in
+    /// global order.
+    pub top: Vec<Vec<(u32, f32, f32)>>,
+}
+
+/// How the reranked score of a candidate is formed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Score {
+    /// The RRT's match logit alone (the paper's reranking).
+    Logit,
+    /// `cos / τ + w · logit` (τ = the contrastive temperature): the global
+    /// similarity fused with the RRT's evidence.
+    Fused { w: f64 },
+}
+
+impl Rescored {
+    /// Metrics of the global ranking.
+    pub fn global_metrics(&self, labels: &[u32], ks: &[usize]) -> Result<Metrics> {
+        Ok(Metrics::from_ranks(
+            &ranking_ranks(&self.global, labels, None)?,
+            ks,
+        )?)
+    }
+
+    /// The reranked rankings: each query's top-k by `score`, then the rest
+    /// of its global ranking.
+    pub fn rankings(&self, score: Score) -> Result<Vec<Vec<u32>>> {
+        self.global
+            .iter()
+            .zip(&self.top)
+            .map(|(g, top)| {
+                let pairs: Vec<(u32, f32)> = top
+                    .iter()
+                    .map(|&(j, cos, logit)| {
+                        let v = match score {
+                            Score::Logit => logit as f64,
+                            Score::Fused { w } => {
+                                cos as f64 / CONTRASTIVE_TEMPERATURE + w * logit as f64
+                            }
+                        };
+                        (j, v as f32)
+                    })
+                    .collect();
+                Ok(merge_reranked_scored(g, &pairs)?)
+            })
+            .collect()
+    }
+
+    /// Metrics of the reranked ranking.
+    pub fn metrics(&self, labels: &[u32], ks: &[usize], score: Score) -> Result<Metrics> {
+        Ok(Metrics::from_ranks(
+            &ranking_ranks(&self.rankings(score)?, labels, None)?,
+            ks,
+        )?)
+    }
+
+    /// The fusion weight of [`FUSION_WEIGHTS`] with the best R@1 (then
+    /// mAP; then the smaller weight) and its metrics. Choose it on a
+    /// validation split only.
+    pub fn best_fusion(&self, labels: &[u32], ks: &[usize]) -> Result<(f64, Metrics)> {
+        let mut best: Option<(f64, Metrics)> = None;
+        for &w in FUSION_WEIGHTS {
+            let m = self.metrics(labels, ks, Score::Fused { w })?;
+            let better = match &best {
+                None => true,
+                Some((_, b)) => (m.r_at_k[0].1, m.map) > (b.r_at_k[0].1, b.map),
+            };
+            if better {
+                best = Some((w, m));
+            }
+        }
+        Ok(best.expect("FUSION_WEIGHTS is not empty"))
+    }
+}
+
+/// Weights `w` of the fused score tried on validation: 0 is the global
+/// ranking itself; the logits of a trained RRT are O(1–10), the similarity
+/// term `cos / 0.05` spans O(10) over a top-k.
+pub const FUSION_WEIGHTS: &[f64] = &[0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
+
+/// The global ranking of every query of `cache` (descriptors `global`) and
+/// the RRT's logits for its top `k`. With `epe_oracle` the RRT gets the EPE
+/// of the true F for candidates of the query's instance and of a random F
+/// otherwise — an oracle upper bound, not the paper's EPE row (its
+/// test-time F needs a pseudo-geometry estimator).
+pub fn rescore(
     model: &RetrievalModel,
     cache: &FeatureCache,
     global: &Tensor,
     k: usize,
-    ks: &[usize],
     epe_oracle: bool,
     seed: u64,
-) -> Result<(Metrics, Metrics)> {
+) -> Result<Rescored> {
     let device = cache.maps.device();
     let n = cache.len();
     let g = global.to_device(Device::Cpu);
     let sims = g.matmul(&g.transpose(0, 1));
     let tokens = tch::no_grad(|| model.remap_local.forward(&cache.maps));
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut global_rankings = Vec::with_capacity(n);
-    let mut reranked = Vec::with_capacity(n);
+    let mut out = Rescored {
+        global: Vec::with_capacity(n),
+        top: Vec::with_capacity(n),
+    };
     let bar = indicatif::ProgressBar::new(n as u64).with_style(
         indicatif::ProgressStyle::with_template("rerank [{bar:30}] {pos}/{len} queries {per_sec}")
             .expect("template"),
@@ -76,15 +162,36 @@ pub fn evaluate_reranking(
                 .logits
         });
         let l = Vec::<f32>::try_from(&logits.to_device(Device::Cpu))?;
-        let pairs: Vec<(u32, f32)> = top.iter().copied().zip(l).collect();
-        reranked.push(merge_reranked_scored(&ranking, &pairs)?);
-        global_rankings.push(ranking);
+        out.top.push(
+            top.iter()
+                .zip(l)
+                .map(|(&j, logit)| (j, scores[j as usize], logit))
+                .collect(),
+        );
+        out.global.push(ranking);
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let gm = Metrics::from_ranks(&ranking_ranks(&global_rankings, &cache.labels, None)?, ks)?;
-    let rm = Metrics::from_ranks(&ranking_ranks(&reranked, &cache.labels, None)?, ks)?;
-    Ok((gm, rm))
+    Ok(out)
+}
+
+/// Metrics of the global ranking, and of the ranking after the RRT
+/// rescored each query's global top-`k` by its logit (followed by the rest
+/// of the global ranking); see [`rescore`].
+pub fn evaluate_reranking(
+    model: &RetrievalModel,
+    cache: &FeatureCache,
+    global: &Tensor,
+    k: usize,
+    ks: &[usize],
+    epe_oracle: bool,
+    seed: u64,
+) -> Result<(Metrics, Metrics)> {
+    let r = rescore(model, cache, global, k, epe_oracle, seed)?;
+    Ok((
+        r.global_metrics(&cache.labels, ks)?,
+        r.metrics(&cache.labels, ks, Score::Logit)?,
+    ))
 }
 
 /// Attention–epipolar agreement (issue "Training", item 8) on up to
@@ -161,4 +268,48 @@ pub fn attention_agreement(
         }
     }
     Ok((rows > 0).then(|| (mass / rows as f64, chance / rows as f64)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 3 queries × 3 candidates: labels [0, 0, 1, 1]; query 0's global
+    /// top-3 puts the non-match first, and the RRT's logits fix it.
+    fn rescored() -> (Rescored, Vec<u32>) {
+        let labels = vec![0, 0, 1, 1];
+        let r = Rescored {
+            global: vec![vec![2, 1, 3], vec![0, 2, 3], vec![3, 0, 1], vec![2, 0, 1]],
+            top: vec![
+                vec![(2, 0.9, -3.0), (1, 0.8, 4.0)],
+                vec![(0, 0.9, 2.0), (2, 0.5, -1.0)],
+                vec![(3, 0.7, 1.0), (0, 0.6, 0.0)],
+                vec![(2, 0.8, 3.0), (0, 0.1, -2.0)],
+            ],
+        };
+        (r, labels)
+    }
+
+    #[test]
+    fn fused_scores_span_global_to_logit() {
+        let (r, labels) = rescored();
+        let g = r.global_metrics(&labels, &[1]).unwrap();
+        assert_eq!(g.r_at_k[0].1, 0.75, "query 0 starts with a non-match");
+        // w = 0 keeps the global order; a large w is the logit order.
+        let zero = r.rankings(Score::Fused { w: 0.0 }).unwrap();
+        assert_eq!(zero, r.global);
+        let logit = r.rankings(Score::Logit).unwrap();
+        assert_eq!(logit[0], vec![1, 2, 3]);
+        assert_eq!(r.rankings(Score::Fused { w: 1e4 }).unwrap(), logit);
+        // cos/τ: 0.9/0.05 = 18 vs 16; w = 0.25 gives 17.25 vs 17 (global
+        // order), w = 0.5 gives 16.5 vs 18 (the match first).
+        let quarter = r.rankings(Score::Fused { w: 0.25 }).unwrap();
+        assert_eq!(quarter[0][0], 2);
+        let half = r.rankings(Score::Fused { w: 0.5 }).unwrap();
+        assert_eq!(half[0][0], 1);
+        // The chosen weight is the smallest with the best R@1 then mAP.
+        let (w, m) = r.best_fusion(&labels, &[1]).unwrap();
+        assert_eq!(m.r_at_k[0].1, 1.0);
+        assert_eq!(w, 0.5, "0.25 does not fix query 0; 0.5 is the first that does");
+    }
 }

@@ -7,6 +7,7 @@
 use anyhow::{bail, Result};
 use epirank_model::loss::{contrastive_loss, CONTRASTIVE_TEMPERATURE};
 use epirank_model::model::{l2_normalize, RetrievalModel};
+use epirank_retrieval::Metrics;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -15,7 +16,7 @@ use tch::Tensor;
 
 use crate::cache::{index, instances_of, FeatureCache};
 use crate::optim::OptimSpec;
-use crate::run::{StepLoss, Task};
+use crate::run::{StepLoss, Task, Validation};
 
 /// Configuration of the global head's training.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -32,6 +33,8 @@ pub struct GlobalTask {
     pooled: Tensor,
     instances: Vec<Vec<usize>>,
     p: usize,
+    /// Pooled maps and labels of the validation split.
+    val: Option<(Tensor, Vec<u32>)>,
 }
 
 impl GlobalTask {
@@ -47,8 +50,24 @@ impl GlobalTask {
             pooled: cache.pooled(),
             instances,
             p: instances_per_batch.max(2),
+            val: None,
         })
     }
+
+    /// Validates every epoch on `val` (R@1 and mAP of its global ranking);
+    /// the run's model is then the best validated epoch.
+    pub fn with_validation(mut self, val: &FeatureCache) -> Self {
+        if !val.is_empty() {
+            self.val = Some((val.pooled(), val.labels.clone()));
+        }
+        self
+    }
+}
+
+/// The selection score of a validation ranking: R@1, then mAP (both in
+/// percent; mAP only breaks R@1 ties in practice).
+pub fn selection_score(m: &Metrics) -> f64 {
+    100.0 * m.r_at_k[0].1 + 0.01 * 100.0 * m.map
 }
 
 impl Task for GlobalTask {
@@ -70,6 +89,20 @@ impl Task for GlobalTask {
                 (ix, lab)
             })
             .collect())
+    }
+
+    fn validate(&mut self, model: &RetrievalModel) -> Result<Option<Validation>> {
+        let Some((pooled, labels)) = &self.val else {
+            return Ok(None);
+        };
+        let d = l2_normalize(&model.remap.forward(pooled));
+        let dim = d.size()[1] as usize;
+        let dv = Vec::<f32>::try_from(d.to_device(tch::Device::Cpu).flatten(0, -1))?;
+        let m = epirank_retrieval::evaluate_descriptors(&dv, dim, labels, &[1, 10])?;
+        Ok(Some(Validation {
+            terms: vec![("R@1", 100.0 * m.r_at_k[0].1), ("mAP", 100.0 * m.map)],
+            score: selection_score(&m),
+        }))
     }
 
     fn loss(

@@ -9,6 +9,7 @@
 //! | module | owns | reads | hands on to |
 //! |---|---|---|---|
 //! | [`extract`] | descriptor stores of a manifest (resumable) | manifests, images, a model | [`cache`], `epirank eval` |
+//! | [`split`] | the validation split carved from the training instances | a training manifest | every stage's model selection |
 //! | [`cache`] | frozen backbone maps + labels + network-input cameras of a split | a store with local tokens | the stages, [`evaluate`] |
 //! | [`global`] | the global head's contrastive stage | a cache | descriptors for ranking and hard negatives |
 //! | [`rerank`] | the RRT stage (frozen / finetune / EPE, L_EPI, L_MaxEPI) | a cache (or images), global descriptors | a trained RRT |
@@ -35,8 +36,8 @@
 //!
 //! # fn main() -> anyhow::Result<()> {
 //! let device = tch::Device::Cpu;
-//! let sd = SettingData::load(Path::new("RET"), Path::new("runs/cache"), false, device)?;
 //! let preset = PresetName::Cpu.preset();
+//! let sd = SettingData::load(Path::new("RET"), Path::new("runs/cache"), false, preset.val, device)?;
 //! let (model, _run) = global_model(&sd, &preset, &preset.global, 0, Path::new("runs/g"), None)?;
 //! let g = global_descriptors(&model, &sd.test);
 //! let g = Vec::<f32>::try_from(g.flatten(0, -1))?;
@@ -58,6 +59,7 @@ pub mod optim;
 pub mod output;
 pub mod rerank;
 pub mod run;
+pub mod split;
 
 #[cfg(test)]
 mod testutil;

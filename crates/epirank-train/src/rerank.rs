@@ -21,15 +21,17 @@ use epirank_model::loss::{epipolar_loss, match_loss, max_epipolar_loss};
 use epirank_model::model::RetrievalModel;
 use epirank_model::rrt::HeadReduction;
 use rand::seq::SliceRandom;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::nn::Module;
 use tch::{Device, Tensor};
 
-use crate::cache::{index, instances_of, load_job, FeatureCache};
+use crate::cache::{backbone_cache, index, instances_of, load_job, FeatureCache};
+use crate::evaluate::{rescore, Rescored, Score};
+use crate::global::selection_score;
 use crate::optim::OptimSpec;
-use crate::run::{StepLoss, Task};
+use crate::run::{StepLoss, Task, Validation};
 
 /// Which epipolar term the RRT trains with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -107,6 +109,24 @@ pub struct RerankTask<'a> {
     instances: Vec<Vec<usize>>,
     /// Per image: candidates for its hard negative.
     hard: Vec<Vec<usize>>,
+    val: Option<RerankVal<'a>>,
+}
+
+/// What an RRT stage validates on after each epoch: the reranked ranking of
+/// a validation split (pure and fused, next to its global ranking) and the
+/// match loss of fixed held-out pairs.
+pub struct RerankVal<'a> {
+    /// Frozen maps, labels and cameras of the validation images.
+    pub cache: &'a FeatureCache,
+    /// Their global descriptors `[N, 128]` (the candidates' source).
+    pub global: Tensor,
+    /// The validation images, for the finetune stage (maps through the
+    /// current backbone).
+    pub manifest: Option<&'a Manifest>,
+    /// Candidates reranked per query.
+    pub k: usize,
+    /// Seed of the EPE's random F and reference pixels at validation.
+    pub seed: u64,
 }
 
 impl<'a> RerankTask<'a> {
@@ -146,7 +166,17 @@ impl<'a> RerankTask<'a> {
             images,
             instances,
             hard,
+            val: None,
         })
+    }
+
+    /// Validates every epoch on `val`; the run's model is then the epoch
+    /// with the best reranked validation R@1 (then mAP).
+    pub fn with_validation(mut self, val: RerankVal<'a>) -> Self {
+        if !val.cache.is_empty() {
+            self.val = Some(val);
+        }
+        self
     }
 
     /// Backbone maps `[3b, C, s, s]` of the batch's images (anchors,
@@ -309,6 +339,60 @@ impl RerankTask<'_> {
     }
 }
 
+/// The match BCE of fixed held-out pairs: each validation image with the
+/// first other view of its instance (positive) and its highest-ranked
+/// global non-match (negative).
+fn held_out_pair_loss(
+    model: &RetrievalModel,
+    cache: &FeatureCache,
+    r: &Rescored,
+    epe: bool,
+    seed: u64,
+) -> Result<f64> {
+    let instances = instances_of(&cache.labels);
+    let (mut a, mut b, mut y) = (Vec::new(), Vec::new(), Vec::new());
+    for (q, ranking) in r.global.iter().enumerate() {
+        let Some(&p) = instances[cache.labels[q] as usize].iter().find(|&&v| v != q) else {
+            continue;
+        };
+        let Some(&n) = ranking
+            .iter()
+            .find(|&&j| cache.labels[j as usize] != cache.labels[q])
+        else {
+            continue;
+        };
+        a.extend([q, q]);
+        b.extend([p, n as usize]);
+        y.extend([1f32, 0.0]);
+    }
+    if a.is_empty() {
+        return Ok(f64::NAN);
+    }
+    let device = cache.maps.device();
+    let tokens = model.remap_local.forward(&cache.maps);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut sum, mut count) = (0.0, 0usize);
+    for ((ca, cb), cy) in a.chunks(64).zip(b.chunks(64)).zip(y.chunks(64)) {
+        let src = tokens.index_select(0, &index(ca, device));
+        let tgt = tokens.index_select(0, &index(cb, device));
+        let angles = if epe {
+            let c1: Vec<_> = ca.iter().map(|&i| cache.cameras[i].clone()).collect();
+            let c2: Vec<_> = cb.iter().map(|&i| cache.cameras[i].clone()).collect();
+            let m: Vec<bool> = cy.iter().map(|&v| v > 0.5).collect();
+            Some(epe_batch(&c1, &c2, &m, cache.s, &mut rng, device)?)
+        } else {
+            None
+        };
+        let out = model
+            .matcher
+            .forward(&src, &tgt, angles.as_ref().map(|(x, y)| (x, y)), None);
+        let l = match_loss(&out.logits, &Tensor::from_slice(cy).to_device(device));
+        sum += l.double_value(&[]) * cy.len() as f64;
+        count += cy.len();
+    }
+    Ok(sum / count as f64)
+}
+
 /// Guides `(G12, G21)` `[s², s²]` of two network-input cameras.
 pub(crate) fn guides_of(
     c1: &Camera,
@@ -449,6 +533,34 @@ impl Task for RerankTask<'_> {
             _ => lm,
         };
         Ok(StepLoss { loss, terms })
+    }
+
+    fn validate(&mut self, model: &RetrievalModel) -> Result<Option<Validation>> {
+        let Some(val) = &self.val else {
+            return Ok(None);
+        };
+        let finetuned = match (val.manifest, &self.images) {
+            (Some(m), Some(src)) => Some(backbone_cache(model, m, src.masked, "val features")?),
+            _ => None,
+        };
+        let cache = finetuned.as_ref().unwrap_or(val.cache);
+        let r = rescore(model, cache, &val.global, val.k, self.cfg.epe, val.seed)?;
+        let ks = [1, 10];
+        let gm = r.global_metrics(&cache.labels, &ks)?;
+        let rm = r.metrics(&cache.labels, &ks, Score::Logit)?;
+        let (w, fm) = r.best_fusion(&cache.labels, &ks)?;
+        let pair_loss = held_out_pair_loss(model, cache, &r, self.cfg.epe, val.seed)?;
+        Ok(Some(Validation {
+            terms: vec![
+                ("pair_loss", pair_loss),
+                ("R@1", 100.0 * rm.r_at_k[0].1),
+                ("mAP", 100.0 * rm.map),
+                ("global_R@1", 100.0 * gm.r_at_k[0].1),
+                ("fused_R@1", 100.0 * fm.r_at_k[0].1),
+                ("fused_w", w),
+            ],
+            score: selection_score(&rm),
+        }))
     }
 
     fn lr_override(&self, epoch: usize) -> Option<f64> {

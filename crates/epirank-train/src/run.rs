@@ -24,6 +24,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use epirank_model::model::RetrievalModel;
+use epirank_model::weights::{load_strict, LoadOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -51,6 +52,18 @@ struct State {
     epochs_done: usize,
     checkpoint: String,
     finished: bool,
+    /// The best validated epoch so far (runs whose task validates).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    best: Option<Best>,
+}
+
+/// The epoch whose validation score is highest so far and its weights.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Best {
+    pub epoch: usize,
+    pub score: f64,
+    /// All variables of the model after that epoch, relative to the run folder.
+    pub weights: String,
 }
 
 impl RunDir {
@@ -114,6 +127,17 @@ impl RunDir {
             &self.dir.join("state.json"),
             (serde_json::to_string_pretty(s)? + "\n").as_bytes(),
         )
+    }
+
+    /// The best validated epoch of the run, if its task validates.
+    pub fn best(&self) -> Result<Option<Best>> {
+        Ok(self.read_state()?.and_then(|s| s.best))
+    }
+
+    fn best_path(&self, epoch: usize) -> PathBuf {
+        self.dir
+            .join("ckpt")
+            .join(format!("best-epoch-{epoch:04}.safetensors"))
     }
 
     fn ckpt(&self, epoch: usize) -> PathBuf {
@@ -212,6 +236,20 @@ pub trait Task {
     fn lr_override(&self, _epoch: usize) -> Option<f64> {
         None
     }
+    /// Held-out evaluation after an epoch (`None`: the task does not
+    /// validate, and the run's model is its last epoch's).
+    fn validate(&mut self, _model: &RetrievalModel) -> Result<Option<Validation>> {
+        Ok(None)
+    }
+}
+
+/// One epoch's held-out evaluation: terms to log (as `val_<name>`) and the
+/// score that selects the run's model (higher is better; the first epoch
+/// with the highest score wins).
+#[derive(Debug, Clone)]
+pub struct Validation {
+    pub terms: Vec<(&'static str, f64)>,
+    pub score: f64,
 }
 
 /// How long and what to train.
@@ -250,6 +288,14 @@ pub fn fit<T: Task>(
     let start = match resume(run, &mut opt, state.as_ref())? {
         Resume::Finished(done) => {
             model.vs.unfreeze();
+            // The run's model may be a validated epoch rather than the last.
+            load_strict(
+                &mut model.vs,
+                &run.model_path(),
+                "",
+                &LoadOptions::default(),
+            )
+            .with_context(|| format!("loading the finished run's model in {}", run.dir.display()))?;
             return Ok(FitOutcome {
                 resumed_from: done,
                 finished: true,
@@ -275,20 +321,20 @@ pub fn fit<T: Task>(
             });
         }
         let stats = train_epoch(run, model, task, &mut opt, spec, epoch, label)?;
-        record_epoch(run, model, &opt, spec, epoch, &stats, label)?;
+        let val = tch::no_grad(|| task.validate(model))?;
+        record_epoch(run, model, &opt, spec, epoch, &stats, val.as_ref(), label)?;
         new_epochs += 1;
     }
     if new_epochs == 0 {
         // Nothing left to train (0 epochs, or interrupted after the last
-        // checkpoint): the current model is the result.
-        model.save(
-            &run.model_path(),
-            json!({"run": run.dir, "epochs": spec.epochs, "log": run.log()?}),
-        )?;
+        // checkpoint): the current model (or the best validated) is the result.
+        let best = state.as_ref().and_then(|s| s.best.clone());
+        save_final(run, model, spec, best.as_ref())?;
         run.write_state(&State {
             epochs_done: start,
             checkpoint: state.map(|s| s.checkpoint).unwrap_or_default(),
             finished: true,
+            best,
         })?;
     }
     model.vs.unfreeze();
@@ -411,13 +457,15 @@ fn train_epoch<T: Task>(
 /// Makes a finished epoch durable, in the order that keeps the folder
 /// consistent at every point: checkpoint, log line, `state.json`; then the
 /// final model (and a finished state) after the last epoch.
+#[allow(clippy::too_many_arguments)]
 fn record_epoch(
     run: &RunDir,
-    model: &RetrievalModel,
+    model: &mut RetrievalModel,
     opt: &Optimizer,
     spec: &FitSpec,
     epoch: usize,
     stats: &EpochStats,
+    val: Option<&Validation>,
     label: &str,
 ) -> Result<()> {
     let mut rec = json!({
@@ -430,6 +478,26 @@ fn record_epoch(
     for (k, m) in &stats.means {
         rec[*k] = json!(m);
     }
+    let previous = run.read_state()?.and_then(|s| s.best);
+    let mut best = previous.clone();
+    if let Some(v) = val {
+        for (k, t) in &v.terms {
+            rec[format!("val_{k}")] = json!(t);
+        }
+        rec["val_score"] = json!(v.score);
+        if previous.as_ref().is_none_or(|b| v.score > b.score) {
+            // Written before the state that names it (a new file per
+            // epoch), so an interruption never leaves a state pointing at
+            // other weights.
+            let p = run.best_path(epoch);
+            epirank_model::weights::save_atomic(&model.vs, &p)?;
+            best = Some(Best {
+                epoch,
+                score: v.score,
+                weights: rel(&run.dir, &p),
+            });
+        }
+    }
     let ck = run.ckpt(epoch);
     epirank_model::weights::write_named_atomic(&opt.checkpoint_tensors(), &ck)?;
     run.append_log(&rec)?;
@@ -438,13 +506,27 @@ fn record_epoch(
         epochs_done: epoch + 1,
         checkpoint: rel(&run.dir, &ck),
         finished: false,
+        best: best.clone(),
     })?;
-    // Keep the last two checkpoints.
+    // Keep the last two checkpoints and the best validated weights.
     if epoch >= 2 {
         std::fs::remove_file(run.ckpt(epoch - 2)).ok();
     }
+    if let (Some(old), Some(new)) = (&previous, &best) {
+        if old.weights != new.weights {
+            std::fs::remove_file(run.dir.join(&old.weights)).ok();
+        }
+    }
+    let val_text = val.map_or(String::new(), |v| {
+        let t: Vec<String> = v
+            .terms
+            .iter()
+            .map(|(k, t)| format!("{k} {t:.4}"))
+            .collect();
+        format!("; val {}", t.join(", "))
+    });
     emit(&format!(
-        "{label} epoch {}/{}: {} ({:.0} s)\n",
+        "{label} epoch {}/{}: {}{val_text} ({:.0} s)\n",
         epoch + 1,
         spec.epochs,
         stats
@@ -456,17 +538,35 @@ fn record_epoch(
         stats.wall_s
     ));
     if finished {
-        let log = run.log()?;
-        model.save(
-            &run.model_path(),
-            json!({"run": run.dir, "epochs": spec.epochs, "log": log}),
-        )?;
+        save_final(run, model, spec, best.as_ref())?;
         run.write_state(&State {
             epochs_done: epoch + 1,
             checkpoint: rel(&run.dir, &ck),
             finished: true,
+            best,
         })?;
     }
+    Ok(())
+}
+
+/// Writes `model.safetensors`: the best validated epoch's weights when the
+/// task validates (loaded into `model` too), else the current ones.
+fn save_final(
+    run: &RunDir,
+    model: &mut RetrievalModel,
+    spec: &FitSpec,
+    best: Option<&Best>,
+) -> Result<()> {
+    if let Some(b) = best {
+        let p = run.dir.join(&b.weights);
+        load_strict(&mut model.vs, &p, "", &LoadOptions::default())
+            .with_context(|| format!("loading the best validated epoch from {}", p.display()))?;
+    }
+    let selected = best.map(|b| json!({"epoch": b.epoch, "score": b.score}));
+    model.save(
+        &run.model_path(),
+        json!({"run": run.dir, "epochs": spec.epochs, "selected": selected, "log": run.log()?}),
+    )?;
     Ok(())
 }
 
@@ -484,12 +584,22 @@ mod tests {
         x: Tensor,
         y: Tensor,
         nan_at: Option<usize>,
+        /// Scripted validation score of each epoch (None: no validation).
+        val_scores: Option<Vec<f64>>,
+        epoch: usize,
     }
 
     impl Task for Toy {
         type Batch = Vec<i64>;
-        fn batches(&mut self, _e: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Vec<i64>>> {
+        fn validate(&mut self, _m: &RetrievalModel) -> Result<Option<Validation>> {
+            Ok(self.val_scores.as_ref().map(|v| Validation {
+                terms: vec![("score", v[self.epoch])],
+                score: v[self.epoch],
+            }))
+        }
+        fn batches(&mut self, e: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Vec<i64>>> {
             use rand::seq::SliceRandom;
+            self.epoch = e;
             let mut ix: Vec<i64> = (0..16).collect();
             ix.shuffle(rng);
             Ok(ix.chunks(4).map(|c| c.to_vec()).collect())
@@ -523,7 +633,85 @@ mod tests {
             x: Tensor::randn([16, 320], (Kind::Float, Device::Cpu)),
             y: Tensor::randn([16, 128], (Kind::Float, Device::Cpu)),
             nan_at,
+            val_scores: None,
+            epoch: 0,
         }
+    }
+
+    #[test]
+    fn the_model_is_the_best_validated_epoch_across_a_resume() {
+        let _g = crate::TORCH_RNG.lock();
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = json!({"what": "toy-val"});
+        let scores = vec![1.0, 5.0, 3.0, 5.0, 4.0];
+        let with_val = || Toy {
+            val_scores: Some(scores.clone()),
+            ..toy(None)
+        };
+        // The weights after epoch index 1 (the first with the top score):
+        // the first two epochs of the same run without validation.
+        let mut m = model();
+        let two = dir.path().join("two");
+        fit(
+            &RunDir::open(&two, &json!({"what": "two"})).unwrap(),
+            &mut m,
+            &mut toy(None),
+            &spec(2, None),
+            "two",
+        )
+        .unwrap();
+        let best_w = remap_w(&m);
+        // Interrupted after 3 epochs, resumed by a fresh process.
+        let run = dir.path().join("run");
+        let mut m = model();
+        fit(
+            &RunDir::open(&run, &cfg).unwrap(),
+            &mut m,
+            &mut with_val(),
+            &spec(5, Some(3)),
+            "v",
+        )
+        .unwrap();
+        let mut m = model();
+        fit(
+            &RunDir::open(&run, &cfg).unwrap(),
+            &mut m,
+            &mut with_val(),
+            &spec(5, None),
+            "v",
+        )
+        .unwrap();
+        let diff = |a: &Tensor| (a - &best_w).abs().max().double_value(&[]);
+        assert_eq!(diff(&remap_w(&m)), 0.0, "in memory");
+        let rd = RunDir::open(&run, &cfg).unwrap();
+        let best = rd.best().unwrap().unwrap();
+        assert_eq!((best.epoch, best.score), (1, 5.0));
+        let log = rd.log().unwrap();
+        assert_eq!(log.len(), 5);
+        assert_eq!(log[2]["val_score"].as_f64(), Some(3.0));
+        // Only the best validated weights are kept beside the last checkpoints.
+        let bests: Vec<_> = std::fs::read_dir(run.join("ckpt"))
+            .unwrap()
+            .filter_map(|e| {
+                let n = e.unwrap().file_name().to_string_lossy().into_owned();
+                n.starts_with("best-").then_some(n)
+            })
+            .collect();
+        assert_eq!(bests, vec!["best-epoch-0001.safetensors".to_string()]);
+        // The saved model, and a finished run opened again, are that epoch.
+        let mut saved = model();
+        epirank_model::weights::load_strict(
+            &mut saved.vs,
+            &rd.model_path(),
+            "",
+            &LoadOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(diff(&remap_w(&saved)), 0.0, "model.safetensors");
+        let mut again = model();
+        let o = fit(&rd, &mut again, &mut with_val(), &spec(5, None), "v").unwrap();
+        assert!(o.finished);
+        assert_eq!(diff(&remap_w(&again)), 0.0, "reopened finished run");
     }
 
     fn spec(epochs: usize, stop_after: Option<usize>) -> FitSpec {

@@ -12,16 +12,25 @@ use tch::Device;
 
 use crate::cache::FeatureCache;
 use crate::extract::{extract, ExtractConfig};
+use crate::split::{carve, sub_manifest, ValSplit};
 
 /// A dataset folder (train.jsonl, test.jsonl) in one setting, with the
-/// frozen-backbone caches of both splits.
+/// frozen-backbone caches of its parts: the training split less the
+/// validation instances carved from it ([`crate::split`]), validation, and
+/// test.
 pub struct SettingData {
     pub setting: &'static str,
     pub masked: bool,
+    /// The training records that train (validation instances removed).
     pub train_manifest: Manifest,
+    /// The validation records (instances of the training split).
+    pub val_manifest: Manifest,
     pub test_manifest: Manifest,
     pub train: FeatureCache,
+    pub val: FeatureCache,
     pub test: FeatureCache,
+    /// How validation was carved.
+    pub val_split: ValSplit,
     pub test_store: PathBuf,
     /// Seconds spent extracting caches in this invocation.
     pub extract_s: f64,
@@ -36,9 +45,16 @@ fn cache_path(cache_dir: &Path, split: &str, m: &Manifest, masked: bool) -> Path
 }
 
 impl SettingData {
-    /// Reads `data/{train,test}.jsonl` and extracts (or reuses) their
-    /// pretrained Lite0 caches in `cache_dir`.
-    pub fn load(data: &Path, cache_dir: &Path, masked: bool, device: Device) -> Result<Self> {
+    /// Reads `data/{train,test}.jsonl`, extracts (or reuses) their
+    /// pretrained Lite0 caches in `cache_dir`, and carves validation from
+    /// the training split.
+    pub fn load(
+        data: &Path,
+        cache_dir: &Path,
+        masked: bool,
+        val_split: ValSplit,
+        device: Device,
+    ) -> Result<Self> {
         let (trp, tep) = (data.join("train.jsonl"), data.join("test.jsonl"));
         for p in [&trp, &tep] {
             if !p.is_file() {
@@ -65,15 +81,27 @@ impl SettingData {
             stores.push(out);
         }
         let extract_s = t0.elapsed().as_secs_f64();
-        let train = FeatureCache::load(&train_manifest, &stores[0], device)?;
+        let full = FeatureCache::load(&train_manifest, &stores[0], device)?;
         let test = FeatureCache::load(&test_manifest, &stores[1], device)?;
+        let (fit_ix, val_ix) = carve(&train_manifest, val_split);
+        let val_manifest = sub_manifest(&train_manifest, &val_ix, "val");
+        let train_manifest = if val_ix.is_empty() {
+            train_manifest
+        } else {
+            sub_manifest(&train_manifest, &fit_ix, "fit")
+        };
+        let train = full.subset(&fit_ix);
+        let val = full.subset(&val_ix);
         Ok(Self {
             setting: if masked { "masked" } else { "full" },
             masked,
             train_manifest,
+            val_manifest,
             test_manifest,
             train,
+            val,
             test,
+            val_split,
             test_store: stores[1].clone(),
             extract_s,
         })
@@ -89,6 +117,11 @@ impl SettingData {
             "setting": self.setting,
             "train_manifest": self.train_manifest.source,
             "train_hash": self.train_manifest.hash,
+            "val": {
+                "fraction": self.val_split.fraction,
+                "seed": self.val_split.seed,
+                "images": self.val.len(),
+            },
             "test_hash": self.test_manifest.hash,
         })
     }

@@ -73,10 +73,10 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
     }
 
     stage("3/4 frozen EfficientNet-Lite0 features (extracted once)");
-    let sd = SettingData::load(&ret, &out.join("cache"), false, cfg.device)?;
+    let mut preset = PresetName::Cpu.preset();
+    let sd = SettingData::load(&ret, &out.join("cache"), false, preset.val, cfg.device)?;
 
     stage("4/4 Table 1 rows on the cached features (cpu preset)");
-    let mut preset = PresetName::Cpu.preset();
     if let Some(e) = cfg.rrt_epochs {
         preset.rrt.epochs = e;
     }
@@ -87,6 +87,7 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
         Method::GlobalTrained,
         Method::RrtFrozen,
         Method::RrtEpi,
+        Method::RrtFused,
     ] {
         let mut r = run_row(&sd, &preset, m, cfg.seed, &group)?;
         if m == Method::GlobalPretrained {

@@ -11,7 +11,14 @@
 //! - `rrt-epe-oracle`: RRT with the Epipolar Positional Encoding of the true
 //!   F for matching pairs and a random F otherwise, at training and at test
 //!   time — an oracle upper bound, not the paper's EPE row;
-//! - `rrt-epi`, `rrt-maxepi`: RRT with λ·L_EPI or λ·L_MaxEPI.
+//! - `rrt-epi`, `rrt-maxepi`: RRT with λ·L_EPI or λ·L_MaxEPI;
+//! - `rrt-fused` (beyond the paper): `rrt-frozen`'s model scoring
+//!   `cos / τ + w · logit`, the global similarity fused with the RRT's
+//!   logit, `w` chosen on validation.
+//!
+//! Validation instances are carved from the training split
+//! ([`crate::split`]); every trained row's model is its best validated
+//! epoch, and nothing is chosen on the test split.
 //!
 //! Every RRT row reranks the same candidate lists (the global top-K of the
 //! row group's `global-trained` model) and the frozen-backbone RRT rows
@@ -32,7 +39,7 @@ mod table;
 pub use data::SettingData;
 pub use demo::{demo, DemoConfig};
 pub use preset::{Preset, PresetName};
-pub use rows::{global_model, rrt_model, run_row, Method};
+pub use rows::{global_model, rrt_model, run_row, Globals, Method};
 pub use stage::{
     method_name, model_of, rerank_config, train_global, train_rerank, StageOutcome, StageRun,
 };

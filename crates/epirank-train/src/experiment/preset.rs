@@ -6,6 +6,7 @@ use serde::Serialize;
 use crate::global::GlobalConfig;
 use crate::optim::{OptimSpec, Rule};
 use crate::rerank::{EpiLoss, RerankConfig, Stage};
+use crate::split::ValSplit;
 use epirank_geometry::GuideRule;
 
 /// Everything a Table 1 run trains with.
@@ -21,6 +22,9 @@ pub struct Preset {
     pub k: usize,
     /// Held-out matching pairs for the attention–epipolar agreement.
     pub agreement_pairs: usize,
+    /// Validation instances carved from the training split (model
+    /// selection, fusion weight).
+    pub val: ValSplit,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -98,6 +102,7 @@ impl PresetName {
                     rrt,
                     k: 100,
                     agreement_pairs: 500,
+                    val: ValSplit::default(),
                 }
             }
             PresetName::PaperSop => {
@@ -120,6 +125,7 @@ impl PresetName {
                     rrt,
                     k: 100,
                     agreement_pairs: 500,
+                    val: ValSplit::default(),
                 }
             }
             PresetName::Cpu => {
@@ -162,6 +168,7 @@ impl PresetName {
                     rrt,
                     k: 10,
                     agreement_pairs: 200,
+                    val: ValSplit::default(),
                 }
             }
         }

@@ -9,15 +9,15 @@ use epirank_model::model::{ModelConfig, RetrievalModel};
 use epirank_retrieval::Metrics;
 use serde::Serialize;
 use serde_json::{json, Value};
-use tch::Device;
+use tch::{Device, Tensor};
 
 use super::{Preset, SettingData, KS};
 use crate::cache::{finetuned_test_cache, normalization};
-use crate::evaluate::{attention_agreement, evaluate_reranking};
+use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::extract::lite0_weights;
 use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
 use crate::output::{emit, write_json};
-use crate::rerank::{trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, Stage};
+use crate::rerank::{trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, RerankVal, Stage};
 use crate::run::{fit, FitSpec, RunDir};
 
 /// The rows of Table 1, in the paper's order.
@@ -32,10 +32,13 @@ pub enum Method {
     RrtEpeOracle,
     RrtEpi,
     RrtMaxepi,
+    /// Beyond the paper: `rrt-frozen`'s model, its logit fused with the
+    /// global similarity (`cos / τ + w · logit`, `w` chosen on validation).
+    RrtFused,
 }
 
 impl Method {
-    pub const ALL: [Method; 7] = [
+    pub const ALL: [Method; 8] = [
         Method::GlobalPretrained,
         Method::GlobalTrained,
         Method::RrtFrozen,
@@ -43,6 +46,7 @@ impl Method {
         Method::RrtEpeOracle,
         Method::RrtEpi,
         Method::RrtMaxepi,
+        Method::RrtFused,
     ];
 
     pub fn name(self) -> &'static str {
@@ -54,6 +58,7 @@ impl Method {
             Method::RrtEpeOracle => "rrt-epe-oracle",
             Method::RrtEpi => "rrt-epi",
             Method::RrtMaxepi => "rrt-maxepi",
+            Method::RrtFused => "rrt-fused",
         }
     }
 
@@ -67,6 +72,7 @@ impl Method {
             Method::RrtEpeOracle => "RRT w/ EPE (oracle F, upper bound)",
             Method::RrtEpi => "RRT w/ Epipolar Loss",
             Method::RrtMaxepi => "RRT w/ Max-Epipolar Loss",
+            Method::RrtFused => "RRT (frozen) fused with global, w on val",
         }
     }
 
@@ -80,7 +86,7 @@ impl Method {
         };
         match self {
             Method::GlobalPretrained | Method::GlobalTrained => None,
-            Method::RrtFrozen => Some(plain),
+            Method::RrtFrozen | Method::RrtFused => Some(plain),
             Method::RrtFinetune => Some(RerankConfig {
                 epi_from_epoch: 0,
                 epi_lr: None,
@@ -127,7 +133,27 @@ pub(crate) fn logged_seconds(run: &RunDir) -> f64 {
         .sum()
 }
 
-/// Trains (or resumes, or loads) the global head of a row group.
+/// Global descriptors `[N, 128]` of the three parts of a setting through a
+/// trained global head: hard negatives (train), candidates of validation
+/// and of test.
+pub struct Globals {
+    pub train: Tensor,
+    pub val: Tensor,
+    pub test: Tensor,
+}
+
+impl Globals {
+    pub fn of(model: &RetrievalModel, sd: &SettingData) -> Self {
+        Self {
+            train: global_descriptors(model, &sd.train),
+            val: global_descriptors(model, &sd.val),
+            test: global_descriptors(model, &sd.test),
+        }
+    }
+}
+
+/// Trains (or resumes, or loads) the global head of a row group; the model
+/// is its best validated epoch.
 pub fn global_model(
     sd: &SettingData,
     preset: &Preset,
@@ -149,7 +175,7 @@ pub fn global_model(
     tch::manual_seed(seed as i64);
     let mut m = RetrievalModel::new(ModelConfig::default(), sd.device());
     m.load_backbone(&lite0_weights()?)?;
-    let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?;
+    let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?.with_validation(&sd.val);
     let spec = FitSpec {
         epochs: cfg.epochs,
         seed,
@@ -167,14 +193,15 @@ pub fn global_model(
     Ok((m, run))
 }
 
-/// Trains (or resumes, or loads) an RRT stage from `init`.
+/// Trains (or resumes, or loads) an RRT stage from `init`; the model is its
+/// best validated epoch.
 #[allow(clippy::too_many_arguments)]
 pub fn rrt_model(
     sd: &SettingData,
     preset: &Preset,
     cfg: &RerankConfig,
     init: &Path,
-    global_train: &tch::Tensor,
+    globals: &Globals,
     seed: u64,
     dir: &Path,
     label: &str,
@@ -194,13 +221,22 @@ pub fn rrt_model(
     tch::manual_seed(seed as i64);
     let mut m = RetrievalModel::load(init, sd.device())
         .with_context(|| format!("loading the initial model {}", init.display()))?;
-    let images = (cfg.stage == Stage::Finetune).then(|| ImageSource {
+    let finetune = cfg.stage == Stage::Finetune;
+    let images = finetune.then(|| ImageSource {
         manifest: &sd.train_manifest,
         masked: sd.masked,
         norm: normalization(m.config.backbone),
         size: m.config.image_size,
     });
-    let mut task = RerankTask::new(cfg.clone(), &sd.train, global_train, images)?;
+    let val = RerankVal {
+        cache: &sd.val,
+        global: globals.val.shallow_clone(),
+        manifest: finetune.then_some(&sd.val_manifest),
+        k: preset.k,
+        seed,
+    };
+    let mut task =
+        RerankTask::new(cfg.clone(), &sd.train, &globals.train, images)?.with_validation(val);
     let spec = FitSpec {
         epochs: cfg.epochs,
         seed,
@@ -253,60 +289,84 @@ pub fn run_row(
             let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
             let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &sd.test.labels, &KS)?;
             let wall = logged_seconds(&run) + t0.elapsed().as_secs_f64();
-            row_json(method, sd.setting, seed, &met, None, wall)
+            let mut r = row_json(method, sd.setting, seed, &met, None, wall);
+            r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
+            r
         }
-        _ => {
-            let cfg = method.rrt_config(preset).expect("an RRT row");
-            let gpath = group.join(Method::GlobalTrained.name()).join("run");
-            let (gm, _) = global_model(sd, preset, &preset.global, seed, &gpath, None)?;
-            let (gtrain, gtest) = (
-                global_descriptors(&gm, &sd.train),
-                global_descriptors(&gm, &sd.test),
-            );
-            let init = if method == Method::RrtFinetune {
-                // From the frozen row's model (trained first if needed).
-                let fcfg = Method::RrtFrozen.rrt_config(preset).expect("rrt");
-                let fdir = group.join(Method::RrtFrozen.name()).join("run");
-                let label = format!("rrt-frozen {} seed {seed}", sd.setting);
-                let (_, frun) = rrt_model(
-                    sd,
-                    preset,
-                    &fcfg,
-                    &RunDir::model_path_of(&gpath),
-                    &gtrain,
-                    seed,
-                    &fdir,
-                    &label,
-                    None,
-                )?;
-                frun.model_path()
-            } else {
-                RunDir::model_path_of(&gpath)
-            };
-            let label = format!("{} {} seed {seed}", method.name(), sd.setting);
-            let (m, run) = rrt_model(
-                sd,
-                preset,
-                &cfg,
-                &init,
-                &gtrain,
-                seed,
-                &dir.join("run"),
-                &label,
-                None,
-            )?;
-            let t1 = Instant::now();
-            let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
-            let test = finetuned.as_ref().unwrap_or(&sd.test);
-            let (_, rm) = evaluate_reranking(&m, test, &gtest, preset.k, &KS, cfg.epe, seed)?;
-            let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
-            let wall = logged_seconds(&run) + t1.elapsed().as_secs_f64();
-            row_json(method, sd.setting, seed, &rm, agree, wall)
-        }
+        _ => rrt_row(sd, preset, method, seed, group)?,
     };
     std::fs::create_dir_all(&dir)?;
     write_json(&done, &row)?;
     Ok(row)
+}
+
+/// An RRT row: its model (trained after the group's global head, and for
+/// the finetune and fused rows after `rrt-frozen`), reranking the test
+/// split's global top-K.
+fn rrt_row(
+    sd: &SettingData,
+    preset: &Preset,
+    method: Method,
+    seed: u64,
+    group: &Path,
+) -> Result<Value> {
+    let cfg = method.rrt_config(preset).expect("an RRT row");
+    let gpath = group.join(Method::GlobalTrained.name()).join("run");
+    let (gm, _) = global_model(sd, preset, &preset.global, seed, &gpath, None)?;
+    let globals = Globals::of(&gm, sd);
+    let frozen = || {
+        let fcfg = Method::RrtFrozen.rrt_config(preset).expect("rrt");
+        let fdir = group.join(Method::RrtFrozen.name()).join("run");
+        let label = format!("rrt-frozen {} seed {seed}", sd.setting);
+        let init = RunDir::model_path_of(&gpath);
+        rrt_model(sd, preset, &fcfg, &init, &globals, seed, &fdir, &label, None)
+    };
+    let label = format!("{} {} seed {seed}", method.name(), sd.setting);
+    let own = group.join(method.name()).join("run");
+    let (m, run) = match method {
+        // Shares rrt-frozen's model; only the scoring differs.
+        Method::RrtFused => frozen()?,
+        Method::RrtFinetune => {
+            let (_, frun) = frozen()?;
+            let init = frun.model_path();
+            rrt_model(sd, preset, &cfg, &init, &globals, seed, &own, &label, None)?
+        }
+        _ => {
+            let init = RunDir::model_path_of(&gpath);
+            rrt_model(sd, preset, &cfg, &init, &globals, seed, &own, &label, None)?
+        }
+    };
+    let t1 = Instant::now();
+    let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
+    let test = finetuned.as_ref().unwrap_or(&sd.test);
+    let rescored = rescore(&m, test, &globals.test, preset.k, cfg.epe, seed)?;
+    let (score, fusion_w) = if method == Method::RrtFused {
+        let v = rescore(&m, &sd.val, &globals.val, preset.k, cfg.epe, seed)?;
+        let (w, _) = v.best_fusion(&sd.val.labels, &KS)?;
+        (Score::Fused { w }, Some(w))
+    } else {
+        (Score::Logit, None)
+    };
+    let rm = rescored.metrics(&test.labels, &KS, score)?;
+    let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
+    // The fused row's training is rrt-frozen's: count its evaluation only.
+    let train_s = if method == Method::RrtFused {
+        0.0
+    } else {
+        logged_seconds(&run)
+    };
+    let mut r = row_json(
+        method,
+        sd.setting,
+        seed,
+        &rm,
+        agree,
+        train_s + t1.elapsed().as_secs_f64(),
+    );
+    r["global"] = rescored.global_metrics(&test.labels, &KS)?.to_json();
+    r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
+    r["fusion_w"] = json!(fusion_w);
+    Ok(r)
 }
 
 #[cfg(test)]

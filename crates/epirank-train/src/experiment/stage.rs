@@ -10,7 +10,7 @@ use epirank_model::model::RetrievalModel;
 use serde_json::{json, Value};
 use tch::Device;
 
-use super::{global_model, rrt_model, PresetName, SettingData, KS};
+use super::{global_model, rrt_model, Globals, PresetName, SettingData, KS};
 use crate::cache::finetuned_test_cache;
 use crate::evaluate::{attention_agreement, evaluate_reranking};
 use crate::global::{global_descriptors, GlobalConfig};
@@ -93,8 +93,8 @@ pub fn method_name(cfg: &RerankConfig) -> &'static str {
 /// Trains the global head with `cfg` and evaluates it.
 pub fn train_global(r: &StageRun, cfg: &GlobalConfig) -> Result<StageOutcome> {
     let t0 = Instant::now();
-    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, r.device)?;
     let preset = r.preset.preset();
+    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, r.device)?;
     let (m, run) = global_model(&sd, &preset, cfg, r.seed, &r.out, r.stop_after_epochs)?;
     if !run.finished() {
         return Ok(StageOutcome::Stopped);
@@ -121,21 +121,18 @@ pub fn train_rerank(
     k: Option<usize>,
 ) -> Result<StageOutcome> {
     let t0 = Instant::now();
-    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, r.device)?;
     let preset = r.preset.preset();
+    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, r.device)?;
     let gpath = model_of(global);
     let gm = RetrievalModel::load(&gpath, sd.train.maps.device())?;
-    let (gtrain, gtest) = (
-        global_descriptors(&gm, &sd.train),
-        global_descriptors(&gm, &sd.test),
-    );
+    let globals = Globals::of(&gm, &sd);
     let init = init.map(model_of).unwrap_or(gpath);
     let (m, run) = rrt_model(
         &sd,
         &preset,
         cfg,
         &init,
-        &gtrain,
+        &globals,
         r.seed,
         &r.out,
         "rerank",
@@ -147,7 +144,7 @@ pub fn train_rerank(
     let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
     let test = finetuned.as_ref().unwrap_or(&sd.test);
     let k = k.unwrap_or(preset.k);
-    let (gmet, rmet) = evaluate_reranking(&m, test, &gtest, k, &KS, cfg.epe, r.seed)?;
+    let (gmet, rmet) = evaluate_reranking(&m, test, &globals.test, k, &KS, cfg.epe, r.seed)?;
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, r.seed)?;
     let mut v = rmet.to_json();
     v["global"] = gmet.to_json();
@@ -155,6 +152,7 @@ pub fn train_rerank(
     v["setting"] = json!(sd.setting);
     v["seed"] = json!(r.seed);
     v["reranked"] = json!(k);
+    v["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
     v["epipolar_agreement"] = json!(agree.map(|a| 100.0 * a.0));
     v["chance_agreement"] = json!(agree.map(|a| 100.0 * a.1));
     v["wall_s"] = json!(t0.elapsed().as_secs_f64());

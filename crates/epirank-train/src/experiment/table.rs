@@ -69,7 +69,7 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     let mut settings = Vec::new();
     for st in &a.settings {
         let masked = *st == Setting::Masked;
-        let sd = SettingData::load(&a.data, &a.cache_dir, masked, a.device)?;
+        let sd = SettingData::load(&a.data, &a.cache_dir, masked, preset.val, a.device)?;
         settings.push(sd.setting);
         for seed in 0..a.seeds {
             let group = a.out.join(sd.setting).join(format!("seed-{seed}"));
