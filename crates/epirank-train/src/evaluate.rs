@@ -22,6 +22,11 @@ use crate::rerank::{epe_angles, epe_batch, guides_of};
 /// Each query's global ranking and the RRT's logits for its global top-k:
 /// everything the pure and the fused reranked rankings are made of.
 pub struct Rescored {
+    /// Items of the cache (the gallery).
+    pub n: usize,
+    /// The items that query, ascending (all of them, or a validation
+    /// split's queries against a larger gallery).
+    pub queries: Vec<usize>,
     /// Per query: the full global ranking (itself excluded).
     pub global: Vec<Vec<u32>>,
     /// Per query: global similarity and RRT logit of each of its top-k, in
@@ -40,12 +45,20 @@ pub enum Score {
 }
 
 impl Rescored {
+    /// Metrics over the queries of per-query rankings.
+    fn metrics_of(&self, rankings: Vec<Vec<u32>>, labels: &[u32], ks: &[usize]) -> Result<Metrics> {
+        let mut full = vec![Vec::new(); self.n];
+        for (&q, r) in self.queries.iter().zip(rankings) {
+            full[q] = r;
+        }
+        let ranks = ranking_ranks(&full, labels, None)?;
+        let mine: Vec<_> = self.queries.iter().map(|&q| ranks[q].clone()).collect();
+        Ok(Metrics::from_ranks(&mine, ks)?)
+    }
+
     /// Metrics of the global ranking.
     pub fn global_metrics(&self, labels: &[u32], ks: &[usize]) -> Result<Metrics> {
-        Ok(Metrics::from_ranks(
-            &ranking_ranks(&self.global, labels, None)?,
-            ks,
-        )?)
+        self.metrics_of(self.global.clone(), labels, ks)
     }
 
     /// The reranked rankings: each query's top-k by `score`, then the rest
@@ -74,10 +87,7 @@ impl Rescored {
 
     /// Metrics of the reranked ranking.
     pub fn metrics(&self, labels: &[u32], ks: &[usize], score: Score) -> Result<Metrics> {
-        Ok(Metrics::from_ranks(
-            &ranking_ranks(&self.rankings(score)?, labels, None)?,
-            ks,
-        )?)
+        self.metrics_of(self.rankings(score)?, labels, ks)
     }
 
     /// The fusion weight of [`FUSION_WEIGHTS`] with the best R@1 (then
@@ -105,7 +115,8 @@ impl Rescored {
 pub const FUSION_WEIGHTS: &[f64] = &[0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
 
 /// The global ranking of every query of `cache` (descriptors `global`) and
-/// the RRT's logits for its top `k`. With `epe_oracle` the RRT gets the EPE
+/// the RRT's logits for its top `k`; the queries are the first `queries`
+/// items (`None`: all), the gallery all of them. With `epe_oracle` the RRT gets the EPE
 /// of the true F for candidates of the query's instance and of a random F
 /// otherwise — an oracle upper bound, not the paper's EPE row (its
 /// test-time F needs a pseudo-geometry estimator).
@@ -114,24 +125,28 @@ pub fn rescore(
     cache: &FeatureCache,
     global: &Tensor,
     k: usize,
+    queries: Option<usize>,
     epe_oracle: bool,
     seed: u64,
 ) -> Result<Rescored> {
     let device = cache.maps.device();
     let n = cache.len();
+    let nq = queries.unwrap_or(n).min(n);
     let g = global.to_device(Device::Cpu);
     let sims = g.matmul(&g.transpose(0, 1));
     let tokens = tch::no_grad(|| model.remap_local.forward(&cache.maps));
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = Rescored {
-        global: Vec::with_capacity(n),
-        top: Vec::with_capacity(n),
+        n,
+        queries: (0..nq).collect(),
+        global: Vec::with_capacity(nq),
+        top: Vec::with_capacity(nq),
     };
-    let bar = indicatif::ProgressBar::new(n as u64).with_style(
+    let bar = indicatif::ProgressBar::new(nq as u64).with_style(
         indicatif::ProgressStyle::with_template("rerank [{bar:30}] {pos}/{len} queries {per_sec}")
             .expect("template"),
     );
-    for q in 0..n {
+    for q in 0..nq {
         let scores = Vec::<f32>::try_from(&sims.get(q as i64))?;
         let ranking = rank_by_scores(&scores, Some(q as u32))?;
         let top: Vec<u32> = ranking.iter().copied().take(k).collect();
@@ -187,7 +202,7 @@ pub fn evaluate_reranking(
     epe_oracle: bool,
     seed: u64,
 ) -> Result<(Metrics, Metrics)> {
-    let r = rescore(model, cache, global, k, epe_oracle, seed)?;
+    let r = rescore(model, cache, global, k, None, epe_oracle, seed)?;
     Ok((
         r.global_metrics(&cache.labels, ks)?,
         r.metrics(&cache.labels, ks, Score::Logit)?,
@@ -279,6 +294,8 @@ mod tests {
     fn rescored() -> (Rescored, Vec<u32>) {
         let labels = vec![0, 0, 1, 1];
         let r = Rescored {
+            n: 4,
+            queries: vec![0, 1, 2, 3],
             global: vec![vec![2, 1, 3], vec![0, 2, 3], vec![3, 0, 1], vec![2, 0, 1]],
             top: vec![
                 vec![(2, 0.9, -3.0), (1, 0.8, 4.0)],
@@ -310,6 +327,9 @@ mod tests {
         // The chosen weight is the smallest with the best R@1 then mAP.
         let (w, m) = r.best_fusion(&labels, &[1]).unwrap();
         assert_eq!(m.r_at_k[0].1, 1.0);
-        assert_eq!(w, 0.5, "0.25 does not fix query 0; 0.5 is the first that does");
+        assert_eq!(
+            w, 0.5,
+            "0.25 does not fix query 0; 0.5 is the first that does"
+        );
     }
 }

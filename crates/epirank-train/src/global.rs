@@ -33,8 +33,9 @@ pub struct GlobalTask {
     pooled: Tensor,
     instances: Vec<Vec<usize>>,
     p: usize,
-    /// Pooled maps and labels of the validation split.
-    val: Option<(Tensor, Vec<u32>)>,
+    /// Pooled maps and labels of the validation gallery, and how many of
+    /// its first images query.
+    val: Option<(Tensor, Vec<u32>, usize)>,
 }
 
 impl GlobalTask {
@@ -54,11 +55,12 @@ impl GlobalTask {
         })
     }
 
-    /// Validates every epoch on `val` (R@1 and mAP of its global ranking);
-    /// the run's model is then the best validated epoch.
-    pub fn with_validation(mut self, val: &FeatureCache) -> Self {
-        if !val.is_empty() {
-            self.val = Some((val.pooled(), val.labels.clone()));
+    /// Validates every epoch (R@1 and mAP of the global ranking of the
+    /// first `queries` images of `val` against all of it); the run's model
+    /// is then the best validated epoch.
+    pub fn with_validation(mut self, val: &FeatureCache, queries: usize) -> Self {
+        if queries > 0 {
+            self.val = Some((val.pooled(), val.labels.clone(), queries));
         }
         self
     }
@@ -92,13 +94,14 @@ impl Task for GlobalTask {
     }
 
     fn validate(&mut self, model: &RetrievalModel) -> Result<Option<Validation>> {
-        let Some((pooled, labels)) = &self.val else {
+        let Some((pooled, labels, queries)) = &self.val else {
             return Ok(None);
         };
         let d = l2_normalize(&model.remap.forward(pooled));
         let dim = d.size()[1] as usize;
         let dv = Vec::<f32>::try_from(d.to_device(tch::Device::Cpu).flatten(0, -1))?;
-        let m = epirank_retrieval::evaluate_descriptors(&dv, dim, labels, &[1, 10])?;
+        let ranks = epirank_retrieval::descriptor_ranks(&dv, dim, labels, None)?;
+        let m = Metrics::from_ranks(&ranks[..*queries], &[1, 10])?;
         Ok(Some(Validation {
             terms: vec![("R@1", 100.0 * m.r_at_k[0].1), ("mAP", 100.0 * m.map)],
             score: selection_score(&m),

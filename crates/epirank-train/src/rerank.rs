@@ -80,6 +80,20 @@ pub struct RerankConfig {
     pub guide: GuideRule,
     /// Cap on the steps of an epoch (CPU budgets of the finetune stage).
     pub max_steps_per_epoch: Option<usize>,
+    /// Which validation ranking selects the run's epoch.
+    #[serde(default)]
+    pub select: Selection,
+}
+
+/// The validation ranking whose R@1 (then mAP) selects an RRT run's epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// The RRT's logit alone (the paper's reranking).
+    #[default]
+    Reranked,
+    /// The fused score with its best weight (the `rrt-fused` row).
+    Fused,
 }
 
 /// A training triplet with the augmentation seeds of its three images.
@@ -116,7 +130,9 @@ pub struct RerankTask<'a> {
 /// a validation split (pure and fused, next to its global ranking) and the
 /// match loss of fixed held-out pairs.
 pub struct RerankVal<'a> {
-    /// Frozen maps, labels and cameras of the validation images.
+    /// Frozen maps, labels and cameras of the validation gallery: the
+    /// validation images (the queries, first) and the training images
+    /// (distractors of the same categories).
     pub cache: &'a FeatureCache,
     /// Their global descriptors `[N, 128]` (the candidates' source).
     pub global: Tensor,
@@ -125,6 +141,8 @@ pub struct RerankVal<'a> {
     pub manifest: Option<&'a Manifest>,
     /// Candidates reranked per query.
     pub k: usize,
+    /// The first `queries` images of `cache` query.
+    pub queries: usize,
     /// Seed of the EPE's random F and reference pixels at validation.
     pub seed: u64,
 }
@@ -173,7 +191,7 @@ impl<'a> RerankTask<'a> {
     /// Validates every epoch on `val`; the run's model is then the epoch
     /// with the best reranked validation R@1 (then mAP).
     pub fn with_validation(mut self, val: RerankVal<'a>) -> Self {
-        if !val.cache.is_empty() {
+        if val.queries > 0 {
             self.val = Some(val);
         }
         self
@@ -351,8 +369,11 @@ fn held_out_pair_loss(
 ) -> Result<f64> {
     let instances = instances_of(&cache.labels);
     let (mut a, mut b, mut y) = (Vec::new(), Vec::new(), Vec::new());
-    for (q, ranking) in r.global.iter().enumerate() {
-        let Some(&p) = instances[cache.labels[q] as usize].iter().find(|&&v| v != q) else {
+    for (&q, ranking) in r.queries.iter().zip(&r.global) {
+        let Some(&p) = instances[cache.labels[q] as usize]
+            .iter()
+            .find(|&&v| v != q)
+        else {
             continue;
         };
         let Some(&n) = ranking
@@ -544,7 +565,15 @@ impl Task for RerankTask<'_> {
             _ => None,
         };
         let cache = finetuned.as_ref().unwrap_or(val.cache);
-        let r = rescore(model, cache, &val.global, val.k, self.cfg.epe, val.seed)?;
+        let r = rescore(
+            model,
+            cache,
+            &val.global,
+            val.k,
+            Some(val.queries),
+            self.cfg.epe,
+            val.seed,
+        )?;
         let ks = [1, 10];
         let gm = r.global_metrics(&cache.labels, &ks)?;
         let rm = r.metrics(&cache.labels, &ks, Score::Logit)?;
@@ -559,7 +588,10 @@ impl Task for RerankTask<'_> {
                 ("fused_R@1", 100.0 * fm.r_at_k[0].1),
                 ("fused_w", w),
             ],
-            score: selection_score(&rm),
+            score: match self.cfg.select {
+                Selection::Reranked => selection_score(&rm),
+                Selection::Fused => selection_score(&fm),
+            },
         }))
     }
 
@@ -601,6 +633,7 @@ mod tests {
             epe,
             guide: GuideRule::Band,
             max_steps_per_epoch: None,
+            select: Selection::Reranked,
         }
     }
 

@@ -295,7 +295,9 @@ pub fn fit<T: Task>(
                 "",
                 &LoadOptions::default(),
             )
-            .with_context(|| format!("loading the finished run's model in {}", run.dir.display()))?;
+            .with_context(|| {
+                format!("loading the finished run's model in {}", run.dir.display())
+            })?;
             return Ok(FitOutcome {
                 resumed_from: done,
                 finished: true,
@@ -518,11 +520,7 @@ fn record_epoch(
         }
     }
     let val_text = val.map_or(String::new(), |v| {
-        let t: Vec<String> = v
-            .terms
-            .iter()
-            .map(|(k, t)| format!("{k} {t:.4}"))
-            .collect();
+        let t: Vec<String> = v.terms.iter().map(|(k, t)| format!("{k} {t:.4}")).collect();
         format!("; val {}", t.join(", "))
     });
     emit(&format!(

@@ -4,9 +4,10 @@
 //!
 //! Per category, a seeded shuffle of its instances gives the first
 //! `round(fraction · n)` (at least one, when the category has at least
-//! [`MIN_INSTANCES_FOR_VAL`]) to validation; every view of an instance goes
-//! to the same side, so no validation query has a training view of its
-//! instance.
+//! [`MIN_INSTANCES_FOR_VAL`]) to validation. When no category is that
+//! large (tiny datasets), the same rule applies to all instances at once.
+//! Every view of an instance goes to the same side, so no validation query
+//! has a training view of its instance.
 
 use std::collections::BTreeMap;
 
@@ -50,7 +51,7 @@ pub fn carve(m: &Manifest, split: ValSplit) -> (Vec<usize>, Vec<usize>) {
     }
     let mut rng = ChaCha8Rng::seed_from_u64(split.seed);
     let mut val = std::collections::BTreeSet::new();
-    for (_, mut inst) in by_cat {
+    let mut take = |mut inst: Vec<&str>, val: &mut std::collections::BTreeSet<String>| {
         inst.sort_unstable();
         inst.shuffle(&mut rng);
         let n = inst.len();
@@ -59,9 +60,16 @@ pub fn carve(m: &Manifest, split: ValSplit) -> (Vec<usize>, Vec<usize>) {
         } else {
             ((split.fraction * n as f64).round() as usize).clamp(1, n - 2)
         };
-        val.extend(inst.into_iter().take(k));
+        val.extend(inst.into_iter().take(k).map(str::to_string));
+    };
+    let all: Vec<&str> = by_cat.values().flatten().copied().collect();
+    for inst in by_cat.into_values() {
+        take(inst, &mut val);
     }
-    (0..m.len()).partition(|&i| !val.contains(m.records[i].instance.as_str()))
+    if val.is_empty() {
+        take(all, &mut val);
+    }
+    (0..m.len()).partition(|&i| !val.contains(&m.records[i].instance))
 }
 
 /// The manifest of records `ix` of `m` (same root; the hash names the parent
@@ -132,12 +140,17 @@ mod tests {
     }
 
     #[test]
-    fn small_categories_keep_their_instances_for_training() {
-        let m = manifest(2, 2, 3);
-        let (fit, val) = carve(&m, ValSplit::default());
-        assert!(val.is_empty());
-        assert_eq!(fit.len(), 12);
+    fn tiny_datasets_carve_across_categories_or_not_at_all() {
         let m = manifest(1, 3, 2);
         assert_eq!(carve(&m, ValSplit::default()).1.len(), 2, "one instance");
+        // No category has 3 instances: one instance of all four.
+        let m = manifest(2, 2, 3);
+        let (fit, val) = carve(&m, ValSplit::default());
+        assert_eq!((fit.len(), val.len()), (9, 3));
+        // Two instances in all: nothing to spare.
+        let m = manifest(1, 2, 3);
+        let (fit, val) = carve(&m, ValSplit::default());
+        assert!(val.is_empty());
+        assert_eq!(fit.len(), 6);
     }
 }

@@ -141,7 +141,7 @@ fn train_resume_and_table1() {
     assert!(out.contains("table1.md"), "{out}");
     let summary = json(&t1.join("summary.json"));
     let rows = summary["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 14);
+    assert_eq!(rows.len(), 16);
     for r in rows {
         for k in [
             "method",
@@ -172,6 +172,7 @@ fn train_resume_and_table1() {
         "Max-Epipolar",
         "EPE (oracle",
         "finetune",
+        "fused with global",
         "full: R@1",
         "masked: R@1",
     ] {
@@ -217,7 +218,8 @@ fn demo_runs_and_reruns_from_what_is_done() {
             "global-pretrained",
             "global-trained",
             "rrt-frozen",
-            "rrt-epi"
+            "rrt-epi",
+            "rrt-fused"
         ]
     );
     for r in summary["rows"].as_array().unwrap() {

@@ -23,11 +23,16 @@ pub struct SettingData {
     pub masked: bool,
     /// The training records that train (validation instances removed).
     pub train_manifest: Manifest,
-    /// The validation records (instances of the training split).
+    /// The validation gallery's records: the validation images (instances
+    /// of the training split; the queries, first), then the training images
+    /// (distractors of the same categories).
     pub val_manifest: Manifest,
     pub test_manifest: Manifest,
     pub train: FeatureCache,
+    /// The validation gallery (as `val_manifest`).
     pub val: FeatureCache,
+    /// The first `val_queries` images of `val` query.
+    pub val_queries: usize,
     pub test: FeatureCache,
     /// How validation was carved.
     pub val_split: ValSplit,
@@ -84,14 +89,16 @@ impl SettingData {
         let full = FeatureCache::load(&train_manifest, &stores[0], device)?;
         let test = FeatureCache::load(&test_manifest, &stores[1], device)?;
         let (fit_ix, val_ix) = carve(&train_manifest, val_split);
-        let val_manifest = sub_manifest(&train_manifest, &val_ix, "val");
+        let gallery: Vec<usize> = val_ix.iter().chain(&fit_ix).copied().collect();
+        let val_manifest = sub_manifest(&train_manifest, &gallery, "val");
         let train_manifest = if val_ix.is_empty() {
             train_manifest
         } else {
             sub_manifest(&train_manifest, &fit_ix, "fit")
         };
         let train = full.subset(&fit_ix);
-        let val = full.subset(&val_ix);
+        let val = full.subset(&gallery);
+        let val_queries = val_ix.len();
         Ok(Self {
             setting: if masked { "masked" } else { "full" },
             masked,
@@ -100,6 +107,7 @@ impl SettingData {
             test_manifest,
             train,
             val,
+            val_queries,
             test,
             val_split,
             test_store: stores[1].clone(),
@@ -120,7 +128,7 @@ impl SettingData {
             "val": {
                 "fraction": self.val_split.fraction,
                 "seed": self.val_split.seed,
-                "images": self.val.len(),
+                "images": self.val_queries,
             },
             "test_hash": self.test_manifest.hash,
         })

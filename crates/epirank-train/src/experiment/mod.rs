@@ -12,9 +12,10 @@
 //!   F for matching pairs and a random F otherwise, at training and at test
 //!   time — an oracle upper bound, not the paper's EPE row;
 //! - `rrt-epi`, `rrt-maxepi`: RRT with λ·L_EPI or λ·L_MaxEPI;
-//! - `rrt-fused` (beyond the paper): `rrt-frozen`'s model scoring
-//!   `cos / τ + w · logit`, the global similarity fused with the RRT's
-//!   logit, `w` chosen on validation.
+//! - `rrt-fused` (beyond the paper): `rrt-frozen`'s training (same config
+//!   and seed, so the same trajectory) scoring `cos / τ + w · logit`, the
+//!   global similarity fused with the RRT's logit; its epoch and `w` are
+//!   chosen on the fused validation ranking.
 //!
 //! Validation instances are carved from the training split
 //! ([`crate::split`]); every trained row's model is its best validated

@@ -5,7 +5,7 @@ use serde::Serialize;
 
 use crate::global::GlobalConfig;
 use crate::optim::{OptimSpec, Rule};
-use crate::rerank::{EpiLoss, RerankConfig, Stage};
+use crate::rerank::{EpiLoss, RerankConfig, Selection, Stage};
 use crate::split::ValSplit;
 use epirank_geometry::GuideRule;
 
@@ -67,6 +67,7 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
         epe: false,
         guide: GuideRule::Band,
         max_steps_per_epoch: None,
+        select: Selection::Reranked,
     }
 }
 

@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use epirank_model::model::{ModelConfig, RetrievalModel};
 use epirank_retrieval::Metrics;
 use serde::Serialize;
@@ -17,8 +17,11 @@ use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::extract::lite0_weights;
 use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
 use crate::output::{emit, write_json};
-use crate::rerank::{trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, RerankVal, Stage};
+use crate::rerank::{
+    trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, RerankVal, Selection, Stage,
+};
 use crate::run::{fit, FitSpec, RunDir};
+use crate::split::MIN_INSTANCES_FOR_VAL;
 
 /// The rows of Table 1, in the paper's order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -32,8 +35,9 @@ pub enum Method {
     RrtEpeOracle,
     RrtEpi,
     RrtMaxepi,
-    /// Beyond the paper: `rrt-frozen`'s model, its logit fused with the
-    /// global similarity (`cos / τ + w · logit`, `w` chosen on validation).
+    /// Beyond the paper: `rrt-frozen`'s training, its logit fused with the
+    /// global similarity (`cos / τ + w · logit`), the epoch and `w` chosen
+    /// on the fused validation ranking.
     RrtFused,
 }
 
@@ -86,7 +90,11 @@ impl Method {
         };
         match self {
             Method::GlobalPretrained | Method::GlobalTrained => None,
-            Method::RrtFrozen | Method::RrtFused => Some(plain),
+            Method::RrtFrozen => Some(plain),
+            Method::RrtFused => Some(RerankConfig {
+                select: Selection::Fused,
+                ..plain
+            }),
             Method::RrtFinetune => Some(RerankConfig {
                 epi_from_epoch: 0,
                 epi_lr: None,
@@ -175,7 +183,8 @@ pub fn global_model(
     tch::manual_seed(seed as i64);
     let mut m = RetrievalModel::new(ModelConfig::default(), sd.device());
     m.load_backbone(&lite0_weights()?)?;
-    let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?.with_validation(&sd.val);
+    let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?
+        .with_validation(&sd.val, sd.val_queries);
     let spec = FitSpec {
         epochs: cfg.epochs,
         seed,
@@ -233,6 +242,7 @@ pub fn rrt_model(
         global: globals.val.shallow_clone(),
         manifest: finetune.then_some(&sd.val_manifest),
         k: preset.k,
+        queries: sd.val_queries,
         seed,
     };
     let mut task =
@@ -319,13 +329,13 @@ fn rrt_row(
         let fdir = group.join(Method::RrtFrozen.name()).join("run");
         let label = format!("rrt-frozen {} seed {seed}", sd.setting);
         let init = RunDir::model_path_of(&gpath);
-        rrt_model(sd, preset, &fcfg, &init, &globals, seed, &fdir, &label, None)
+        rrt_model(
+            sd, preset, &fcfg, &init, &globals, seed, &fdir, &label, None,
+        )
     };
     let label = format!("{} {} seed {seed}", method.name(), sd.setting);
     let own = group.join(method.name()).join("run");
     let (m, run) = match method {
-        // Shares rrt-frozen's model; only the scoring differs.
-        Method::RrtFused => frozen()?,
         Method::RrtFinetune => {
             let (_, frun) = frozen()?;
             let init = frun.model_path();
@@ -339,9 +349,20 @@ fn rrt_row(
     let t1 = Instant::now();
     let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
     let test = finetuned.as_ref().unwrap_or(&sd.test);
-    let rescored = rescore(&m, test, &globals.test, preset.k, cfg.epe, seed)?;
+    let rescored = rescore(&m, test, &globals.test, preset.k, None, cfg.epe, seed)?;
     let (score, fusion_w) = if method == Method::RrtFused {
-        let v = rescore(&m, &sd.val, &globals.val, preset.k, cfg.epe, seed)?;
+        if sd.val_queries == 0 {
+            bail!("rrt-fused chooses its weight on the validation split, and this training split has too few instances to carve one (at least {MIN_INSTANCES_FOR_VAL} are needed)");
+        }
+        let v = rescore(
+            &m,
+            &sd.val,
+            &globals.val,
+            preset.k,
+            Some(sd.val_queries),
+            cfg.epe,
+            seed,
+        )?;
         let (w, _) = v.best_fusion(&sd.val.labels, &KS)?;
         (Score::Fused { w }, Some(w))
     } else {
@@ -349,20 +370,8 @@ fn rrt_row(
     };
     let rm = rescored.metrics(&test.labels, &KS, score)?;
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
-    // The fused row's training is rrt-frozen's: count its evaluation only.
-    let train_s = if method == Method::RrtFused {
-        0.0
-    } else {
-        logged_seconds(&run)
-    };
-    let mut r = row_json(
-        method,
-        sd.setting,
-        seed,
-        &rm,
-        agree,
-        train_s + t1.elapsed().as_secs_f64(),
-    );
+    let wall = logged_seconds(&run) + t1.elapsed().as_secs_f64();
+    let mut r = row_json(method, sd.setting, seed, &rm, agree, wall);
     r["global"] = rescored.global_metrics(&test.labels, &KS)?.to_json();
     r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
     r["fusion_w"] = json!(fusion_w);
