@@ -14,6 +14,7 @@
 //! | [`global`] | the global head's contrastive stage | a cache | descriptors for ranking and hard negatives |
 //! | [`rerank`] | the RRT stage (frozen / finetune / EPE, L_EPI, L_MaxEPI) | a cache (or images), global descriptors | a trained RRT |
 //! | [`run`], [`optim`] | run folders with exact resume; optimisers and schedules | a [`run::Task`] | `model.safetensors`, `log.jsonl` |
+//! | [`eval`] | a split's metrics from a store or a ranking file (`epirank eval`) | manifests, stores, ranking files | `metrics.json` |
 //! | [`evaluate`] | reranked metrics, attention–epipolar agreement | a model, a cache | the rows' `metrics.json` |
 //! | [`experiment`] | presets, Table 1 rows and runner, the demo, the tables | a CO3D-Retrieve folder | `summary.json`, `table1.md` |
 //!
@@ -51,6 +52,7 @@
 //! [`experiment::demo`].
 
 pub mod cache;
+pub mod eval;
 pub mod evaluate;
 pub mod experiment;
 pub mod extract;
