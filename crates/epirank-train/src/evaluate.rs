@@ -133,7 +133,8 @@ pub fn rescore(
     let n = cache.len();
     let nq = queries.unwrap_or(n).min(n);
     let g = global.to_device(Device::Cpu);
-    let sims = g.matmul(&g.transpose(0, 1));
+    // Rows of the queries only, against the whole gallery.
+    let sims = g.narrow(0, 0, nq as i64).matmul(&g.transpose(0, 1));
     let tokens = tch::no_grad(|| model.remap_local.forward(&cache.maps));
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = Rescored {

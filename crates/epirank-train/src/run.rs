@@ -10,7 +10,11 @@
 //!   the config names); `state.json` names the last complete one and is
 //!   written last, so an interruption at any point leaves a consistent run;
 //!   the last two are kept;
-//! - `model.safetensors` (+ sidecar): the final model, once finished.
+//! - `model.safetensors` (+ sidecar): the final model, once finished — the
+//!   best validated epoch's weights when the stage validates
+//!   ([`Task::validate`]: each new best is written to
+//!   `ckpt/best-epoch-NNNN.safetensors` before the state that names it),
+//!   else the last epoch's.
 //!
 //! Re-running on the folder resumes exactly: model, optimiser state and
 //! step count come from the last checkpoint, and every epoch's random
@@ -33,7 +37,7 @@ use serde_json::{json, Value};
 use tch::Tensor;
 
 use crate::optim::{OptimSpec, Optimizer};
-use crate::output::{emit, write_atomic};
+use crate::output::{emit, write_atomic, write_json};
 
 /// The random generator of one epoch: a pure function of `(seed, epoch)`.
 pub fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
@@ -86,10 +90,7 @@ impl RunDir {
                 );
             }
         } else {
-            write_atomic(
-                &path,
-                (serde_json::to_string_pretty(config)? + "\n").as_bytes(),
-            )?;
+            write_json(&path, config)?;
         }
         Ok(Self {
             dir: dir.to_path_buf(),
@@ -123,10 +124,7 @@ impl RunDir {
     }
 
     fn write_state(&self, s: &State) -> Result<()> {
-        write_atomic(
-            &self.dir.join("state.json"),
-            (serde_json::to_string_pretty(s)? + "\n").as_bytes(),
-        )
+        write_json(&self.dir.join("state.json"), s)
     }
 
     /// The best validated epoch of the run, if its task validates.
@@ -360,14 +358,15 @@ fn resume(run: &RunDir, opt: &mut Optimizer, state: Option<&State>) -> Result<Re
     let Some(st) = state.filter(|s| s.epochs_done > 0) else {
         return Ok(Resume::From(0));
     };
+    if st.finished && run.model_path().is_file() {
+        // `fit` loads the final model itself; the optimiser is not needed.
+        return Ok(Resume::Finished(st.epochs_done));
+    }
     let ck = run.dir.join(&st.checkpoint);
     let t = epirank_model::weights::read_tensors(&ck)
         .with_context(|| format!("resuming from {}", ck.display()))?;
     opt.load_checkpoint(&t)
         .with_context(|| format!("resuming from {}", ck.display()))?;
-    if st.finished && run.model_path().is_file() {
-        return Ok(Resume::Finished(st.epochs_done));
-    }
     Ok(Resume::From(st.epochs_done))
 }
 

@@ -1,9 +1,10 @@
 //! The demo: the paper's claim end to end on 2 CPU cores, on cached
 //! frozen-backbone features. Generates a small synthetic CO3D-Retrieve,
-//! extracts the pretrained EfficientNet-Lite0 maps once, then runs four
+//! extracts the pretrained EfficientNet-Lite0 maps once, then runs five
 //! Table 1 rows with the `cpu` preset: the pretrained global descriptor; a
 //! trained global head; an RRT trained without and with the Epipolar Loss
-//! (same budget, same seed), reranking each query's global top-K. Writes
+//! (same budget, same seed), reranking each query's global top-K; and the
+//! RRT fused with the global similarity (`rrt-fused`, chosen on validation). Writes
 //! `summary.json`, `table.md` and each row's `metrics.json`. Re-running
 //! reuses every stage already done (synth, manifests, caches, trained rows;
 //! an interrupted training resumes from its last epoch).
