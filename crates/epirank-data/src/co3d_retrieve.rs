@@ -25,8 +25,16 @@
 //! Within each category, sequences (one per object instance) are sorted by
 //! name and shuffled with a seeded ChaCha8 generator; the first half
 //! (rounded up) is `train`, the rest `test`.
+//!
+//! For data-scaling experiments the test split can instead be fixed to the
+//! instances of an existing `test.jsonl` ([`Co3dRetrieveOptions::test_instances`]:
+//! every other sequence trains), and the training split capped per category
+//! ([`Co3dRetrieveOptions::train_per_category`], taking sequences in the
+//! shuffled order, so that smaller caps give nested subsets). `epirank synth`
+//! renders instance `i` identically whatever the instance count, so a larger
+//! generation with the default's test instances keeps its test split exactly.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use epirank_geometry::Camera;
@@ -52,12 +60,22 @@ pub const VIEW_SPACING_DEG: f64 = 72.0;
 pub const AZIMUTH_TOLERANCE_DEG: f64 = 18.0;
 
 /// Options of [`build_co3d_retrieve`].
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct Co3dRetrieveOptions {
     /// Seed of the train/test split.
     pub seed: u64,
     /// Restrict to these categories (all when empty).
     pub categories: Vec<String>,
+    /// The test split is exactly these instances (`category/sequence`), its
+    /// records in this order (so that the instances of an existing
+    /// `test.jsonl`, in file order, reproduce it byte for byte); every other
+    /// usable sequence trains. `None`: the seeded halves.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub test_instances: Option<Vec<String>>,
+    /// At most this many training instances per category (in the seeded
+    /// order); the rest are left out (`unused` in the summary).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_per_category: Option<usize>,
 }
 
 /// What [`build_co3d_retrieve`] wrote.
@@ -67,6 +85,8 @@ pub struct Co3dRetrieveSummary {
     pub train: SplitCounts,
     pub test: SplitCounts,
     pub sequences_seen: usize,
+    /// Training sequences left out by `train_per_category`.
+    pub unused: usize,
     /// Sequences skipped, with the reason.
     pub skipped: Vec<(String, String)>,
     pub options: Co3dRetrieveOptions,
@@ -222,6 +242,16 @@ pub fn build_co3d_retrieve(
     let mut records = Vec::new();
     let mut skipped = Vec::new();
     let mut seen = 0;
+    let mut unused = 0;
+    let mut found = BTreeSet::new();
+    let test_rank: Option<BTreeMap<&str, usize>> = options.test_instances.as_ref().map(|t| {
+        let mut m = BTreeMap::new();
+        for i in t {
+            let next = m.len();
+            m.entry(i.as_str()).or_insert(next);
+        }
+        m
+    });
     for (ci, category) in categories.iter().enumerate() {
         progress(ci, categories.len());
         let frames = read_frame_annotations(root, category)?;
@@ -233,8 +263,20 @@ pub fn build_co3d_retrieve(
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(options.seed ^ fnv1a(category));
         names.shuffle(&mut rng);
         let n_train = names.len().div_ceil(2);
+        let mut trained = 0;
         for (rank, name) in names.iter().enumerate() {
             seen += 1;
+            let instance = format!("{category}/{name}");
+            let split = match &test_rank {
+                Some(t) if t.contains_key(instance.as_str()) => "test",
+                Some(_) => "train",
+                None if rank < n_train => "train",
+                None => "test",
+            };
+            if split == "train" && options.train_per_category.is_some_and(|n| trained >= n) {
+                unused += 1;
+                continue;
+            }
             let mut seq = by_seq[name].clone();
             seq.sort_by_key(|f| f.frame_number);
             let cams = seq
@@ -262,7 +304,10 @@ pub fn build_co3d_retrieve(
                     continue;
                 }
             };
-            let split = if rank < n_train { "train" } else { "test" };
+            if split == "train" {
+                trained += 1;
+            }
+            found.insert(instance.clone());
             for s in selected {
                 let (k, f) = seq
                     .iter()
@@ -271,7 +316,7 @@ pub fn build_co3d_retrieve(
                     .expect("selected frames come from the sequence");
                 records.push(ManifestRecord {
                     path: f.image.path.clone(),
-                    instance: format!("{category}/{name}"),
+                    instance: instance.clone(),
                     category: category.clone(),
                     split: split.into(),
                     mask: f.mask.as_ref().map(|m| m.path.clone()),
@@ -281,6 +326,21 @@ pub fn build_co3d_retrieve(
         }
     }
     progress(categories.len(), categories.len());
+    if let Some(t) = &test_rank {
+        if let Some(missing) = t.keys().find(|i| !found.contains(**i)) {
+            return Err(DataError::InvalidArgument(format!(
+                "test instance {missing:?} (of {} given) is not a usable sequence under {}: the fixed test split must come from the same generation (same synth seed, at least as many instances per category)",
+                t.len(),
+                root.display()
+            )));
+        }
+        // Stable: an instance's views keep their order.
+        records.sort_by_key(|r| {
+            (r.split == "test")
+                .then(|| t[r.instance.as_str()])
+                .unwrap_or(0)
+        });
+    }
     let (train, test): (Vec<_>, Vec<_>) = records.into_iter().partition(|r| r.split == "train");
     if train.is_empty() || test.is_empty() {
         return Err(DataError::format(
@@ -298,6 +358,7 @@ pub fn build_co3d_retrieve(
         train: count(&train),
         test: count(&test),
         sequences_seen: seen,
+        unused,
         skipped,
         options: options.clone(),
     };

@@ -10,10 +10,14 @@ use epirank_data::manifest::Manifest;
 use epirank_data::synth::{generate, NoProgress, SynthParams};
 
 fn tiny_synth(dir: &Path) -> std::path::PathBuf {
-    let root = dir.join("synth");
+    synth_with(dir, "synth", 4)
+}
+
+fn synth_with(dir: &Path, name: &str, instances: usize) -> std::path::PathBuf {
+    let root = dir.join(name);
     let params = SynthParams {
         categories: 3,
-        instances_per_category: 4,
+        instances_per_category: instances,
         frames: 20,
         width: 64,
         height: 64,
@@ -28,10 +32,7 @@ fn co3d_retrieve_on_synth() {
     let dir = tempfile::tempdir().unwrap();
     let root = tiny_synth(dir.path());
     let out = dir.path().join("retrieve");
-    let opts = Co3dRetrieveOptions {
-        seed: 0,
-        categories: vec![],
-    };
+    let opts = Co3dRetrieveOptions::default();
     let mut calls = 0;
     let s = build_co3d_retrieve(&root, &out, &opts, &mut |_, _| calls += 1).unwrap();
     assert!(calls >= 2);
@@ -79,11 +80,70 @@ fn co3d_retrieve_on_synth() {
     );
     // Unknown category is an error naming it.
     let bad = Co3dRetrieveOptions {
-        seed: 0,
         categories: vec!["teapot".into()],
+        ..Default::default()
     };
     let e = build_co3d_retrieve(&root, &dir.path().join("x"), &bad, &mut |_, _| {}).unwrap_err();
     assert!(e.to_string().contains("\"teapot\""), "{e}");
+}
+
+/// Data scaling: a larger generation with the default's test instances
+/// keeps the test split byte for byte; capped training splits are nested.
+#[test]
+fn fixed_test_split_and_capped_training_instances() {
+    let dir = tempfile::tempdir().unwrap();
+    let small = tiny_synth(dir.path());
+    let base = dir.path().join("base");
+    build_co3d_retrieve(&small, &base, &Default::default(), &mut |_, _| {}).unwrap();
+    let test = Manifest::read(&base.join("test.jsonl"), None).unwrap();
+    let fixed: Vec<String> = test.records.iter().map(|r| r.instance.clone()).collect();
+    let fixed_set: std::collections::BTreeSet<String> = fixed.iter().cloned().collect();
+    let big = synth_with(dir.path(), "big", 7);
+    let instances = |p: &Path| -> std::collections::BTreeSet<String> {
+        let m = Manifest::read(p, None).unwrap();
+        m.records.iter().map(|r| r.instance.clone()).collect()
+    };
+    let mut trains = Vec::new();
+    for cap in [Some(2), Some(3), None] {
+        let out = dir.path().join(format!("scaled-{cap:?}"));
+        let s = build_co3d_retrieve(
+            &big,
+            &out,
+            &Co3dRetrieveOptions {
+                test_instances: Some(fixed.clone()),
+                train_per_category: cap,
+                ..Default::default()
+            },
+            &mut |_, _| {},
+        )
+        .unwrap();
+        assert!(
+            std::fs::read(out.join("test.jsonl")).unwrap()
+                == std::fs::read(base.join("test.jsonl")).unwrap(),
+            "the fixed test split changed"
+        );
+        // 7 per category, 2 of them test: 5 train unless capped.
+        assert_eq!(s.train.instances, 3 * cap.unwrap_or(5));
+        assert_eq!(s.unused, 3 * (5 - cap.unwrap_or(5)));
+        let tr = instances(&out.join("train.jsonl"));
+        assert!(tr.is_disjoint(&fixed_set));
+        trains.push(tr);
+    }
+    assert!(trains[0].is_subset(&trains[1]) && trains[1].is_subset(&trains[2]));
+    // A test instance the generation lacks is an error naming it.
+    let mut missing = fixed.clone();
+    missing.push("mug/not_a_sequence".into());
+    let e = build_co3d_retrieve(
+        &big,
+        &dir.path().join("bad"),
+        &Co3dRetrieveOptions {
+            test_instances: Some(missing),
+            ..Default::default()
+        },
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("mug/not_a_sequence"), "{e}");
 }
 
 #[test]

@@ -3,7 +3,8 @@
 //! - [`epipolar_loss`]: L_EPI (Sec. 3.3, Eq. 1), BCE between σ(A) and the
 //!   epipolar guide, summed over all `s² × s²` cells and both directions;
 //! - [`max_epipolar_loss`]: L_MaxEPI (Eq. 2) = L_zero + L_max;
-//! - [`match_loss`]: BCE on the RRT's match logit;
+//! - [`match_loss`]: BCE on the RRT's match logit ([`smoothed_match_loss`]
+//!   with label smoothing);
 //! - [`contrastive_loss`]: the batch-wise contrastive loss of the global
 //!   descriptors (RRT's recipe, temperature 0.05).
 //!
@@ -87,6 +88,13 @@ pub fn match_loss(logits: &Tensor, labels: &Tensor) -> Tensor {
         None,
         Reduction::Mean,
     )
+}
+
+/// [`match_loss`] with label smoothing ε: targets `1 − ε/2` for matches and
+/// `ε/2` for non-matches (ε = 0 is `match_loss`).
+pub fn smoothed_match_loss(logits: &Tensor, labels: &Tensor, eps: f64) -> Tensor {
+    let y = labels.to_kind(Kind::Float) * (1.0 - eps) + eps / 2.0;
+    match_loss(logits, &y)
 }
 
 /// Temperature of the batch-wise contrastive loss (RRT's recipe).

@@ -169,3 +169,26 @@ fn contrastive_loss_hand_computed() {
     let wrong = Tensor::from_slice(&[0i64, 1, 0, 1]);
     assert!(contrastive_loss(&d, &wrong, tau).double_value(&[]) > 10.0);
 }
+
+#[test]
+fn label_smoothing_moves_the_optimum_off_infinity() {
+    let labels = Tensor::from_slice(&[1.0f32, 0.0]);
+    let logits = Tensor::from_slice(&[2.0f32, -1.0]);
+    // ε = 0 is the plain BCE.
+    let d = smoothed_match_loss(&logits, &labels, 0.0) - match_loss(&logits, &labels);
+    assert!(d.abs().double_value(&[]) < 1e-7);
+    // With ε the optimum of a match is log((1 − ε/2) / (ε/2)), not +∞, and
+    // of a non-match its negative: the gradient vanishes there.
+    let eps = 0.1;
+    let z = ((1.0 - eps / 2.0) / (eps / 2.0)).ln() as f32;
+    let x = Tensor::from_slice(&[z, -z]).set_requires_grad(true);
+    smoothed_match_loss(&x, &labels, eps).backward();
+    assert!(x.grad().abs().max().double_value(&[]) < 1e-6);
+    // …and a more confident logit costs more.
+    let far = Tensor::from_slice(&[z + 3.0, -z - 3.0]);
+    let at = Tensor::from_slice(&[z, -z]);
+    assert!(
+        smoothed_match_loss(&far, &labels, eps).double_value(&[])
+            > smoothed_match_loss(&at, &labels, eps).double_value(&[])
+    );
+}

@@ -10,10 +10,13 @@
 //! |---|---|---|---|
 //! | [`extract`] | descriptor stores of a manifest (resumable) | manifests, images, a model | [`cache`], `epirank eval` |
 //! | [`split`] | the validation split carved from the training instances | a training manifest | every stage's model selection |
+//! | [`augment`] | random-resized-crop + flip views of a split through the frozen backbone (resumable) | a manifest, a model | the frozen RRT stage |
 //! | [`cache`] | frozen backbone maps + labels + network-input cameras of a split | a store with local tokens | the stages, [`evaluate`] |
 //! | [`global`] | the global head's contrastive stage | a cache | descriptors for ranking and hard negatives |
 //! | [`rerank`] | the RRT stage (frozen / finetune / EPE, L_EPI, L_MaxEPI) | a cache (or images), global descriptors | a trained RRT |
 //! | [`run`], [`optim`] | run folders with exact resume; optimisers and schedules | a [`run::Task`] | `model.safetensors`, `log.jsonl` |
+//! | [`bench`] | timings of the training step (against PyTorch in `benches/`) | – | `epirank bench` |
+//! | [`curves`] | a run's learning curves | `log.jsonl` | `curves.png` |
 //! | [`eval`] | a split's metrics from a store or a ranking file (`epirank eval`) | manifests, stores, ranking files | `metrics.json` |
 //! | [`evaluate`] | reranked metrics, attention–epipolar agreement | a model, a cache | the rows' `metrics.json` |
 //! | [`experiment`] | presets, Table 1 rows and runner, the demo, the tables | a CO3D-Retrieve folder | `summary.json`, `table1.md` |
@@ -51,7 +54,10 @@
 //! The whole Table 1 is [`experiment::table1`]; the demo is
 //! [`experiment::demo`].
 
+pub mod augment;
+pub mod bench;
 pub mod cache;
+pub mod curves;
 pub mod eval;
 pub mod evaluate;
 pub mod experiment;

@@ -64,6 +64,17 @@ impl OptimSpec {
         };
         self.lr * decay * warm
     }
+
+    /// The schedule of a run stretched from `from` to `to` epochs: a decay
+    /// that spanned the run (`decay_every == from`) spans the new one; a
+    /// fixed step decay stays as it was.
+    pub fn stretched(&self, from: usize, to: usize) -> Self {
+        let mut s = self.clone();
+        if s.decay_every > 0 && s.decay_every == from {
+            s.decay_every = to;
+        }
+        s
+    }
 }
 
 /// Batch-norm statistics live in the var store but are buffers, not
@@ -424,6 +435,15 @@ mod tests {
             ..s
         };
         assert!((smooth.lr_at(1, 10) - 0.1 * 0.1f64.sqrt()).abs() < 1e-12);
+        // A decay over the whole run stretches with it; a step decay does not.
+        let whole = OptimSpec {
+            decay_every: 5,
+            ..smooth.clone()
+        };
+        assert_eq!(whole.stretched(5, 30).decay_every, 30);
+        let long = whole.stretched(5, 30);
+        assert!((long.lr_at(15, 100) - whole.lr * 0.1f64.sqrt()).abs() < 1e-12);
+        assert_eq!(s.stretched(7, 30).decay_every, 2);
     }
 
     #[test]

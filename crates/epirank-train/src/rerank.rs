@@ -17,7 +17,7 @@ use epirank_geometry::{
     epipolar_guides, epipolar_plane_angles, fundamental, random_fundamental, random_pixel, Camera,
     GuideRule,
 };
-use epirank_model::loss::{epipolar_loss, match_loss, max_epipolar_loss};
+use epirank_model::loss::{epipolar_loss, match_loss, max_epipolar_loss, smoothed_match_loss};
 use epirank_model::model::RetrievalModel;
 use epirank_model::rrt::HeadReduction;
 use rand::seq::SliceRandom;
@@ -83,6 +83,15 @@ pub struct RerankConfig {
     /// Which validation ranking selects the run's epoch.
     #[serde(default)]
     pub select: Selection,
+    /// Label smoothing ε of the match BCE (targets 1 − ε/2 and ε/2; the
+    /// official RRT config: 0.1).
+    #[serde(default)]
+    pub label_smoothing: f64,
+    /// Augmented views per training image in the frozen stage's cache
+    /// ([`crate::augment`]); each step draws, per image, the test-time view
+    /// or one of these. 0: the test-time view only.
+    #[serde(default)]
+    pub aug_views: usize,
 }
 
 /// The validation ranking whose R@1 (then mAP) selects an RRT run's epoch.
@@ -124,6 +133,17 @@ pub struct RerankTask<'a> {
     /// Per image: candidates for its hard negative.
     hard: Vec<Vec<usize>>,
     val: Option<RerankVal<'a>>,
+    /// The test-time maps followed by the augmented views (view-major) and
+    /// their cameras; `None`: the test-time maps only.
+    views: Option<ViewBank>,
+}
+
+/// The frozen stage's views of every training image: view 0 is the cache's
+/// test-time view, views 1..=V the augmentation cache's.
+struct ViewBank {
+    maps: Tensor,
+    cameras: Vec<Option<Camera>>,
+    views: usize,
 }
 
 /// What an RRT stage validates on after each epoch: the reranked ranking of
@@ -159,6 +179,12 @@ impl<'a> RerankTask<'a> {
         if (cfg.stage == Stage::Finetune) != images.is_some() {
             bail!("the finetune stage needs the images, the frozen stage the cache only");
         }
+        if !(0.0..1.0).contains(&cfg.label_smoothing) {
+            bail!(
+                "label smoothing must be in [0, 1), got {}",
+                cfg.label_smoothing
+            );
+        }
         if (cfg.epe || cfg.epi != EpiLoss::None) && cache.cameras.iter().all(Option::is_none) {
             bail!("the epipolar loss and EPE need cameras; this dataset has none");
         }
@@ -185,7 +211,42 @@ impl<'a> RerankTask<'a> {
             instances,
             hard,
             val: None,
+            views: None,
         })
+    }
+
+    /// Draws each image of a step among its test-time view and the `V`
+    /// views of `aug` (from [`crate::augment::aug_cache`] on this stage's
+    /// training manifest: `V·N` maps, view-major).
+    pub fn with_views(mut self, aug: &FeatureCache) -> Result<Self> {
+        let n = self.cache.len();
+        if self.cfg.stage != Stage::Frozen {
+            bail!("augmented views are for the frozen stage (the finetune stage augments in the loop)");
+        }
+        if aug.len() % n != 0 || aug.is_empty() || aug.labels[..n] != self.cache.labels[..] {
+            bail!(
+                "the augmentation cache holds {} maps, not a whole number of views of the {n} training images",
+                aug.len()
+            );
+        }
+        self.views = Some(ViewBank {
+            maps: Tensor::cat(
+                &[
+                    &self.cache.maps,
+                    &aug.maps.to_device(self.cache.maps.device()),
+                ],
+                0,
+            ),
+            cameras: self
+                .cache
+                .cameras
+                .iter()
+                .chain(&aug.cameras)
+                .cloned()
+                .collect(),
+            views: 1 + aug.len() / n,
+        });
+        Ok(self)
     }
 
     /// Validates every epoch on `val`; the run's model is then the epoch
@@ -210,13 +271,22 @@ impl<'a> RerankTask<'a> {
             })
             .collect();
         let device = self.cache.maps.device();
-        match &self.images {
-            None => {
+        match (&self.images, &self.views) {
+            (None, None) => {
                 let ix: Vec<usize> = order.iter().map(|o| o.0).collect();
                 let cams = ix.iter().map(|&i| self.cache.cameras[i].clone()).collect();
                 Ok((self.cache.maps.index_select(0, &index(&ix, device)), cams))
             }
-            Some(src) => {
+            (None, Some(bank)) => {
+                let n = self.cache.len();
+                let ix: Vec<usize> = order
+                    .iter()
+                    .map(|&(i, seed)| (seed % bank.views as u64) as usize * n + i)
+                    .collect();
+                let cams = ix.iter().map(|&j| bank.cameras[j].clone()).collect();
+                Ok((bank.maps.index_select(0, &index(&ix, device)), cams))
+            }
+            (Some(src), _) => {
                 use rayon::prelude::*;
                 let m = src.manifest;
                 let samples = order
@@ -543,7 +613,11 @@ impl Task for RerankTask<'_> {
             .iter()
             .map(|&m| f32::from(u8::from(m)))
             .collect();
-        let lm = match_loss(&out.logits, &Tensor::from_slice(&labels).to_device(device));
+        let lm = smoothed_match_loss(
+            &out.logits,
+            &Tensor::from_slice(&labels).to_device(device),
+            self.cfg.label_smoothing,
+        );
         let mut terms = vec![("match", lm.double_value(&[]))];
         let loss = match (epi_on, out.a12, out.a21) {
             (true, Some(a12), Some(a21)) => {
@@ -634,6 +708,8 @@ mod tests {
             guide: GuideRule::Band,
             max_steps_per_epoch: None,
             select: Selection::Reranked,
+            label_smoothing: 0.0,
+            aug_views: 0,
         }
     }
 
@@ -667,6 +743,53 @@ mod tests {
             .unwrap()
             .unwrap();
         assert!((0.0..=1.0).contains(&a) && c > 0.0 && c < 1.0);
+    }
+
+    #[test]
+    fn steps_draw_among_the_test_time_and_augmented_views() {
+        let _g = crate::TORCH_RNG.lock();
+        let cache = toy_cache();
+        let m = small_rrt();
+        let global = global_descriptors(&m, &cache);
+        // Two augmented views, told apart by an offset: view v adds 100·v.
+        let n = cache.len() as i64;
+        let aug = FeatureCache {
+            maps: Tensor::cat(&[&cache.maps + 100.0, &cache.maps + 200.0], 0),
+            labels: [cache.labels.clone(), cache.labels.clone()].concat(),
+            cameras: [cache.cameras.clone(), cache.cameras.clone()].concat(),
+            s: 7,
+        };
+        let task = RerankTask::new(rerank_cfg(EpiLoss::Epi, false), &cache, &global, None)
+            .unwrap()
+            .with_views(&aug)
+            .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let t: Vec<Triplet> = (0..n as usize).map(|a| task.triplet(a, &mut rng)).collect();
+        let (maps, cams) = task.maps(&m, &t).unwrap();
+        let mut seen = [0; 3];
+        for (r, x) in t.iter().enumerate() {
+            for (k, (i, seed)) in [
+                (x.anchor, x.seeds[0]),
+                (x.positive, x.seeds[1]),
+                (x.negative, x.seeds[2]),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let v = (seed % 3) as usize;
+                seen[v] += 1;
+                let got = maps.get((k * t.len() + r) as i64);
+                let want = cache.maps.get(i as i64) + 100.0 * v as f64;
+                assert!((got - want).abs().max().double_value(&[]) < 1e-4);
+                assert_eq!(cams[k * t.len() + r], aug.cameras[i]);
+            }
+        }
+        assert!(seen.iter().all(|&c| c > 0), "views drawn {seen:?}");
+        // A cache of another size is refused.
+        let bad = cache.subset(&[0, 1, 2]);
+        let task =
+            RerankTask::new(rerank_cfg(EpiLoss::None, false), &cache, &global, None).unwrap();
+        assert!(task.with_views(&bad).is_err());
     }
 
     #[test]

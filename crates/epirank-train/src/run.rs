@@ -3,7 +3,8 @@
 //! A run folder holds
 //! - `config.json`: the full configuration including the seed; re-running
 //!   on the folder with a different configuration is refused;
-//! - `log.jsonl`: one line per finished epoch (loss terms, lr, steps, time);
+//! - `log.jsonl`: one line per finished epoch (loss terms, lr, steps, time,
+//!   validation), drawn after each epoch to `curves.png` ([`crate::curves`]);
 //! - `ckpt/epoch-NNNN.safetensors`: the trainable variables (`model.*`)
 //!   and the optimiser state (`optim.*`) after each epoch, written
 //!   atomically (the frozen variables are those of the initial model, which
@@ -37,6 +38,9 @@ use serde_json::{json, Value};
 use tch::Tensor;
 
 use crate::optim::{OptimSpec, Optimizer};
+
+/// The learning-curve figure of a run folder.
+pub const CURVES: &str = "curves.png";
 use crate::output::{emit, write_atomic, write_json};
 
 /// The random generator of one epoch: a pure function of `(seed, epoch)`.
@@ -502,6 +506,9 @@ fn record_epoch(
     let ck = run.ckpt(epoch);
     epirank_model::weights::write_named_atomic(&opt.checkpoint_tensors(), &ck)?;
     run.append_log(&rec)?;
+    let png =
+        crate::curves::learning_curves_png(&run.log()?, label, best.as_ref().map(|b| b.epoch))?;
+    write_atomic(&run.dir.join(CURVES), &png)?;
     let finished = epoch + 1 == spec.epochs;
     run.write_state(&State {
         epochs_done: epoch + 1,

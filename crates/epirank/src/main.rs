@@ -37,6 +37,8 @@ enum Command {
     Extract(cmd::extract::ExtractArgs),
     /// Model inspection: run the RRT on given tokens (parity checks).
     Model(cmd::model::ModelArgs),
+    /// Benchmarks of the hot paths (compare with the PyTorch references in benches/).
+    Bench(cmd::bench::BenchArgs),
     /// Synthetic multi-view object benchmark in the CO3Dv2 layout: generate, check, contact sheet.
     Synth(cmd::synth::SynthArgs),
 }
@@ -53,6 +55,7 @@ fn main() {
         Command::Extract(args) => cmd::extract::run(args),
         Command::Model(args) => cmd::model::run(args),
         Command::Synth(args) => cmd::synth::run(args),
+        Command::Bench(args) => cmd::bench::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

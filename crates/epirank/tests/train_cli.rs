@@ -79,7 +79,12 @@ fn train_resume_and_table1() {
     );
     assert_eq!(m1["R@1"], m2["R@1"]);
     assert_eq!(m1["mAP"], m2["mAP"]);
-    for f in ["config.json", "model.safetensors", "state.json"] {
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "state.json",
+        "curves.png",
+    ] {
         assert!(g2.join(f).is_file(), "{f}");
     }
     assert_eq!(json(&g2.join("config.json"))["seed"], 0);
@@ -131,6 +136,40 @@ fn train_resume_and_table1() {
     assert_eq!(a["R@1"], b["R@1"]);
     assert!(a["epipolar_agreement"].as_f64().is_some());
 
+    // Augmented views and label smoothing: the views are cached beside the
+    // frozen features (once), the run records both in its config.
+    let r3 = dir.path().join("r3");
+    let mut v = vec!["train".to_string(), "rerank".into()];
+    v.extend(common(&r3));
+    v.extend(
+        [
+            "--global",
+            s(&g1),
+            "--epochs",
+            "1",
+            "--aug-views",
+            "2",
+            "--label-smoothing",
+            "0.1",
+            "--k",
+            "5",
+        ]
+        .iter()
+        .map(|x| x.to_string()),
+    );
+    call(v.clone());
+    let aug: Vec<_> = std::fs::read_dir(&cache)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("aug-"))
+        .collect();
+    assert_eq!(aug.len(), 1, "one augmentation cache");
+    assert!(aug[0].path().join("view-01.safetensors").is_file());
+    let c = json(&r3.join("config.json"));
+    assert_eq!(c["config"]["aug_views"], 2);
+    assert_eq!(c["config"]["label_smoothing"], 0.1);
+    assert!(json(&r3.join("metrics.json"))["R@1"].as_f64().is_some());
+
     // Table 1: every row, both settings, one seed; then a re-run reads the
     // rows back.
     let t1 = dir.path().join("t1");
@@ -159,6 +198,14 @@ fn train_resume_and_table1() {
         }
         let rrt = r["method"].as_str().unwrap().starts_with("rrt");
         assert_eq!(r["epipolar_agreement"].is_null(), !rrt, "{r}");
+        // The epipolar rows chose λ on validation among the preset's three.
+        if ["rrt-epi", "rrt-maxepi"].contains(&r["method"].as_str().unwrap()) {
+            let tried = r["lambda_val"].as_array().unwrap();
+            assert_eq!(tried.len(), 3, "{r}");
+            let score = |t: &Value| t["val_score"].as_f64().unwrap_or(f64::NEG_INFINITY);
+            let chosen = tried.iter().find(|t| t["lambda"] == r["lambda"]).unwrap();
+            assert!(tried.iter().all(|t| score(t) <= score(chosen)), "{r}");
+        }
         let path = t1
             .join(r["setting"].as_str().unwrap())
             .join("seed-0")

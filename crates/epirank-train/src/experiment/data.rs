@@ -39,6 +39,8 @@ pub struct SettingData {
     pub test_store: PathBuf,
     /// Seconds spent extracting caches in this invocation.
     pub extract_s: f64,
+    /// Where the caches live (augmentation caches go beside them).
+    pub cache_dir: PathBuf,
 }
 
 fn cache_path(cache_dir: &Path, split: &str, m: &Manifest, masked: bool) -> PathBuf {
@@ -112,6 +114,7 @@ impl SettingData {
             val_split,
             test_store: stores[1].clone(),
             extract_s,
+            cache_dir: cache_dir.to_path_buf(),
         })
     }
 

@@ -67,7 +67,7 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
             &ret,
             &Co3dRetrieveOptions {
                 seed: cfg.seed,
-                categories: vec![],
+                ..Default::default()
             },
             &mut |_, _| {},
         )?;

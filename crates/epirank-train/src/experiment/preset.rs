@@ -25,6 +25,10 @@ pub struct Preset {
     /// Validation instances carved from the training split (model
     /// selection, fusion weight).
     pub val: ValSplit,
+    /// The values of λ the epipolar rows (`rrt-epi`, `rrt-maxepi`) train
+    /// with; each row keeps the one with the best validation score. One
+    /// value: no sweep.
+    pub lambdas: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -68,6 +72,8 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
         guide: GuideRule::Band,
         max_steps_per_epoch: None,
         select: Selection::Reranked,
+        label_smoothing: 0.0,
+        aug_views: 0,
     }
 }
 
@@ -104,6 +110,7 @@ impl PresetName {
                     k: 100,
                     agreement_pairs: 500,
                     val: ValSplit::default(),
+                    lambdas: vec![1.0],
                 }
             }
             PresetName::PaperSop => {
@@ -127,6 +134,7 @@ impl PresetName {
                     k: 100,
                     agreement_pairs: 500,
                     val: ValSplit::default(),
+                    lambdas: vec![1.0],
                 }
             }
             PresetName::Cpu => {
@@ -170,6 +178,10 @@ impl PresetName {
                     k: 10,
                     agreement_pairs: 200,
                     val: ValSplit::default(),
+                    // The L_EPI sum runs over 2 × 49 × 49 cells: λ = 2e-4
+                    // barely moves the attention, 2e-3 moves it well above
+                    // chance (README, Table 1 follow-up).
+                    lambdas: vec![2e-4, 2e-3, 2e-2],
                 }
             }
         }

@@ -12,6 +12,7 @@ use serde_json::{json, Value};
 use tch::{Device, Tensor};
 
 use super::{Preset, SettingData, KS};
+use crate::augment::{aug_cache, aug_cache_dir, AUG_SEED};
 use crate::cache::{finetuned_test_cache, normalization};
 use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::extract::lite0_weights;
@@ -247,6 +248,27 @@ pub fn rrt_model(
     };
     let mut task =
         RerankTask::new(cfg.clone(), &sd.train, &globals.train, images)?.with_validation(val);
+    if cfg.aug_views > 0 {
+        if finetune {
+            bail!("augmented views (aug_views) are for the frozen stage; the finetune stage augments in the loop");
+        }
+        let dir = aug_cache_dir(
+            &sd.cache_dir,
+            &sd.train_manifest,
+            sd.masked,
+            cfg.aug_views,
+            AUG_SEED,
+        );
+        let aug = aug_cache(
+            &m,
+            &sd.train_manifest,
+            sd.masked,
+            cfg.aug_views,
+            AUG_SEED,
+            &dir,
+        )?;
+        task = task.with_views(&aug)?;
+    }
     let spec = FitSpec {
         epochs: cfg.epochs,
         seed,
@@ -334,16 +356,64 @@ fn rrt_row(
         )
     };
     let label = format!("{} {} seed {seed}", method.name(), sd.setting);
-    let own = group.join(method.name()).join("run");
-    let (m, run) = match method {
+    let own = group.join(method.name());
+    let mut lambda_val = Vec::new();
+    let (m, run, lambda) = match method {
         Method::RrtFinetune => {
             let (_, frun) = frozen()?;
             let init = frun.model_path();
-            rrt_model(sd, preset, &cfg, &init, &globals, seed, &own, &label, None)?
+            let (m, r) = rrt_model(
+                sd,
+                preset,
+                &cfg,
+                &init,
+                &globals,
+                seed,
+                &own.join("run"),
+                &label,
+                None,
+            )?;
+            (m, r, None)
+        }
+        Method::RrtEpi | Method::RrtMaxepi if preset.lambdas.len() > 1 => {
+            // λ chosen on validation: one run per value, the best validated kept.
+            let init = RunDir::model_path_of(&gpath);
+            let mut best: Option<(RetrievalModel, RunDir, f64, f64)> = None;
+            for &lambda in &preset.lambdas {
+                let c = RerankConfig {
+                    lambda,
+                    ..cfg.clone()
+                };
+                let dir = own.join(format!("lambda-{lambda:e}")).join("run");
+                let l = format!("{label} λ {lambda:e}");
+                let (m, r) = rrt_model(sd, preset, &c, &init, &globals, seed, &dir, &l, None)?;
+                // Without a validation split every value scores alike and
+                // the first is kept.
+                let val_score = r.best()?.map(|b| b.score);
+                lambda_val.push(json!({"lambda": lambda, "val_score": val_score}));
+                let score = val_score.unwrap_or(f64::NEG_INFINITY);
+                if best.as_ref().is_none_or(|b| score > b.3) {
+                    best = Some((m, r, lambda, score));
+                }
+            }
+            let (m, r, lambda, _) = best.expect("at least two values of λ");
+            (m, r, Some(lambda))
         }
         _ => {
             let init = RunDir::model_path_of(&gpath);
-            rrt_model(sd, preset, &cfg, &init, &globals, seed, &own, &label, None)?
+            let (m, r) = rrt_model(
+                sd,
+                preset,
+                &cfg,
+                &init,
+                &globals,
+                seed,
+                &own.join("run"),
+                &label,
+                None,
+            )?;
+            let lambda = (cfg.epi != EpiLoss::None).then_some(cfg.lambda);
+            (m, r, lambda)
         }
     };
     let t1 = Instant::now();
@@ -375,6 +445,10 @@ fn rrt_row(
     r["global"] = rescored.global_metrics(&test.labels, &KS)?.to_json();
     r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
     r["fusion_w"] = json!(fusion_w);
+    r["lambda"] = json!(lambda);
+    if !lambda_val.is_empty() {
+        r["lambda_val"] = json!(lambda_val);
+    }
     Ok(r)
 }
 

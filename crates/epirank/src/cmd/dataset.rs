@@ -33,6 +33,13 @@ enum DatasetCommand {
         /// Only these categories (comma-separated).
         #[arg(long, value_delimiter = ',')]
         categories: Vec<String>,
+        /// Fix the test split to the instances of this test.jsonl (every other sequence trains):
+        /// data scaling on a larger `synth` generation with the same seed keeps the test split exactly.
+        #[arg(long)]
+        test_from: Option<PathBuf>,
+        /// At most this many training instances per category (nested as N grows).
+        #[arg(long)]
+        train_per_category: Option<usize>,
     },
     /// Stanford Online Products: Ebay_train.txt / Ebay_test.txt → manifests.
     Sop {
@@ -80,7 +87,19 @@ pub fn run(args: DatasetArgs) -> Result<()> {
             out,
             seed,
             categories,
+            test_from,
+            train_per_category,
         } => {
+            let test_instances = match &test_from {
+                Some(p) => Some(
+                    epirank_data::manifest::Manifest::read(p, None)?
+                        .records
+                        .into_iter()
+                        .map(|r| r.instance)
+                        .collect(),
+                ),
+                None => None,
+            };
             let bar = ProgressBar::new(0).with_style(
                 ProgressStyle::with_template(
                     "{prefix} [{bar:30}] {pos}/{len} categories {elapsed}",
@@ -88,7 +107,12 @@ pub fn run(args: DatasetArgs) -> Result<()> {
                 .expect("valid template"),
             );
             bar.set_prefix("co3d-retrieve");
-            let options = Co3dRetrieveOptions { seed, categories };
+            let options = Co3dRetrieveOptions {
+                seed,
+                categories,
+                test_instances,
+                train_per_category,
+            };
             let summary = build_co3d_retrieve(&co3d_root, &out, &options, &mut |done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
@@ -111,6 +135,12 @@ pub fn run(args: DatasetArgs) -> Result<()> {
                     "; reasons in summary.json"
                 }
             ));
+            if summary.unused > 0 {
+                emit(&format!(
+                    "  {} training sequences left out by --train-per-category\n",
+                    summary.unused
+                ));
+            }
             emit(&format!("wrote {}/{{train,test}}.jsonl\n", out.display()));
             Ok(())
         }

@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
+pub mod bench;
 pub mod dataset;
 pub mod demo;
 pub mod eval;

@@ -44,7 +44,7 @@ struct Common {
     preset: PresetName,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Override the preset's epochs.
+    /// Override the preset's epochs (a decay over the whole run stretches with it).
     #[arg(long)]
     epochs: Option<usize>,
     /// Override the preset's (peak) learning rate.
@@ -114,6 +114,16 @@ struct RerankArgs {
     /// Candidates reranked per test query.
     #[arg(long)]
     k: Option<usize>,
+    /// Label smoothing ε of the match BCE (official RRT: 0.1).
+    #[arg(long)]
+    label_smoothing: Option<f64>,
+    /// Augmented (random-resized-crop + flip) views per training image, cached beside the
+    /// frozen features and drawn among with the test-time view each step (frozen stage).
+    #[arg(long)]
+    aug_views: Option<usize>,
+    /// Select the epoch on the fused validation ranking (global + w·logit, the rrt-fused row).
+    #[arg(long)]
+    select_fused: bool,
 }
 
 /// Replaces `field` with the override when one was given.
@@ -127,6 +137,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let (out, outcome) = match args.command {
         TrainCommand::Global(GlobalArgs { c }) => {
             let mut cfg = c.preset.preset().global;
+            if let Some(e) = c.epochs {
+                cfg.optim = cfg.optim.stretched(cfg.epochs, e);
+            }
             set(&mut cfg.epochs, c.epochs);
             set(&mut cfg.optim.lr, c.lr);
             (c.out.clone(), train_global(&c.stage_run()?, &cfg)?)
@@ -134,7 +147,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
         TrainCommand::Rerank(a) => {
             let c = &a.c;
             let mut cfg = rerank_config(c.preset, a.stage, a.epi, a.epe)?;
+            if let Some(e) = c.epochs {
+                cfg.optim = cfg.optim.stretched(cfg.epochs, e);
+            }
             set(&mut cfg.epochs, c.epochs);
+            set(&mut cfg.label_smoothing, a.label_smoothing);
+            set(&mut cfg.aug_views, a.aug_views);
+            if a.select_fused {
+                cfg.select = epirank_train::rerank::Selection::Fused;
+            }
             set(&mut cfg.optim.lr, c.lr);
             set(&mut cfg.lambda, a.lambda);
             set(&mut cfg.epi_from_epoch, a.epi_from_epoch);

@@ -1,0 +1,93 @@
+//! Benchmarks of the training hot paths, compared against PyTorch by
+//! `benches/rrt_step.sh` (never timed in tests).
+//!
+//! [`rrt_step`] times one optimiser step of the frozen RRT stage exactly as
+//! [`crate::run::fit`] runs it — the task's loss on a batch of triplets
+//! (local head, pairs, RRT forward, smoothed match BCE), backward, gradient
+//! clipping, Adam — on random 320-channel 7×7 maps with the full RRT
+//! (6 layers, 4 heads, d 128, FF 1024). `benches/rrt_step_pytorch.py` does
+//! the same in plain PyTorch.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use epirank_model::model::{ModelConfig, RetrievalModel};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::cache::FeatureCache;
+use crate::experiment::PresetName;
+use crate::optim::Optimizer;
+use crate::rerank::{trainable, RerankTask, Stage};
+use crate::run::Task;
+
+/// Timings of [`rrt_step`].
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTimes {
+    /// Anchors per step (each gives a positive and a negative pair).
+    pub batch: usize,
+    /// Median milliseconds per step.
+    pub ms: f64,
+    /// Every timed step, ms.
+    pub all_ms: Vec<f64>,
+}
+
+/// Times `iters` steps (after `warmup`) of the frozen RRT stage with the
+/// `cpu` preset's optimiser and `batch` anchors per step.
+pub fn rrt_step(batch: usize, warmup: usize, iters: usize, device: Device) -> Result<StepTimes> {
+    tch::manual_seed(0);
+    let model = RetrievalModel::new(ModelConfig::default(), device);
+    // 2 views per instance, enough instances for distinct triplets.
+    let n = (4 * batch).max(8);
+    let cache = FeatureCache {
+        maps: Tensor::randn([n as i64, 320, 7, 7], (Kind::Float, device)),
+        labels: (0..n as u32).map(|i| i / 2).collect(),
+        cameras: vec![None; n],
+        s: 7,
+    };
+    let global = Tensor::randn([n as i64, 128], (Kind::Float, device));
+    let mut cfg = PresetName::Cpu.preset().rrt;
+    cfg.batch = batch;
+    let mut task = RerankTask::new(cfg.clone(), &cache, &global, None)?;
+    let mut opt = Optimizer::new(&model.vs, &trainable(Stage::Frozen), cfg.optim.clone())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut batches = Vec::new();
+    let mut all_ms = Vec::new();
+    for i in 0..warmup + iters {
+        if batches.is_empty() {
+            batches = task.batches(0, &mut rng)?;
+        }
+        let b = batches.pop().expect("a batch");
+        let t0 = Instant::now();
+        opt.zero_grad();
+        let sl = task.loss(&model, b, 0, &mut rng)?;
+        sl.loss.backward();
+        opt.clip();
+        opt.step(cfg.optim.lr);
+        if device.is_cuda() {
+            tch::Cuda::synchronize(0);
+        }
+        if i >= warmup {
+            all_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let mut sorted = all_ms.clone();
+    sorted.sort_by(f64::total_cmp);
+    let ms = sorted.get(sorted.len() / 2).copied().unwrap_or(f64::NAN);
+    Ok(StepTimes { batch, ms, all_ms })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_step_bench_runs_real_steps() {
+        let _g = crate::TORCH_RNG.lock();
+        let t = rrt_step(2, 1, 2, Device::Cpu).unwrap();
+        assert_eq!(t.all_ms.len(), 2);
+        assert!(t.ms > 0.0 && t.ms.is_finite());
+    }
+}
