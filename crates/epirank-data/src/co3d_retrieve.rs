@@ -336,9 +336,11 @@ pub fn build_co3d_retrieve(
         }
         // Stable: an instance's views keep their order.
         records.sort_by_key(|r| {
-            (r.split == "test")
-                .then(|| t[r.instance.as_str()])
-                .unwrap_or(0)
+            if r.split == "test" {
+                t[r.instance.as_str()]
+            } else {
+                0
+            }
         });
     }
     let (train, test): (Vec<_>, Vec<_>) = records.into_iter().partition(|r| r.split == "train");

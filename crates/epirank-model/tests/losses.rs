@@ -179,7 +179,7 @@ fn label_smoothing_moves_the_optimum_off_infinity() {
     assert!(d.abs().double_value(&[]) < 1e-7);
     // With ε the optimum of a match is log((1 − ε/2) / (ε/2)), not +∞, and
     // of a non-match its negative: the gradient vanishes there.
-    let eps = 0.1;
+    let eps: f64 = 0.1;
     let z = ((1.0 - eps / 2.0) / (eps / 2.0)).ln() as f32;
     let x = Tensor::from_slice(&[z, -z]).set_requires_grad(true);
     smoothed_match_loss(&x, &labels, eps).backward();

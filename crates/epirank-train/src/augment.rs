@@ -14,7 +14,7 @@
 //!
 //! # Layout
 //!
-//! A folder (by default `<cache dir>/aug-<manifest hash>[-masked]-v<V>-seed<S>`)
+//! A folder (by default `<cache dir>/aug-<digest of the manifest hash>[-masked]-v<V>-seed<S>`)
 //! holding `meta.json` — the manifest's hash and path, the backbone's
 //! fingerprint ([`backbone_fingerprint`]), views, seed, image size, masked —
 //! and `view-NN.safetensors` with `maps` `[N, C, s, s]` for each view,
@@ -103,9 +103,12 @@ pub fn aug_cache_dir(
     views: usize,
     seed: u64,
 ) -> PathBuf {
+    // The hash of a sub-manifest (the training part after validation is
+    // carved) is its parent's with a suffix: digest the whole of it.
+    let digest = Sha256::digest(manifest.hash.as_bytes());
+    let short: String = digest.iter().take(6).map(|b| format!("{b:02x}")).collect();
     cache_dir.join(format!(
-        "aug-{}{}-v{views}-seed{seed}",
-        &manifest.hash[..12],
+        "aug-{short}{}-v{views}-seed{seed}",
         if masked { "-masked" } else { "" }
     ))
 }

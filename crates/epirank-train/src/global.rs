@@ -105,6 +105,7 @@ impl Task for GlobalTask {
         Ok(Some(Validation {
             terms: vec![("R@1", 100.0 * m.r_at_k[0].1), ("mAP", 100.0 * m.map)],
             score: selection_score(&m),
+            alt: vec![],
         }))
     }
 

@@ -19,6 +19,7 @@
 //! | [`curves`] | a run's learning curves | `log.jsonl` | `curves.png` |
 //! | [`eval`] | a split's metrics from a store or a ranking file (`epirank eval`) | manifests, stores, ranking files | `metrics.json` |
 //! | [`evaluate`] | reranked metrics, attention–epipolar agreement | a model, a cache | the rows' `metrics.json` |
+//! | [`shipped`] | rerankers the repository ships (heads + RRT without the backbone, with provenance) | a finished RRT run | the demo |
 //! | [`experiment`] | presets, Table 1 rows and runner, the demo, the tables | a CO3D-Retrieve folder | `summary.json`, `table1.md` |
 //!
 //! Below it: `epirank-geometry` (cameras, F, guides), `epirank-data`
@@ -67,6 +68,7 @@ pub mod optim;
 pub mod output;
 pub mod rerank;
 pub mod run;
+pub mod shipped;
 pub mod split;
 
 #[cfg(test)]

@@ -94,6 +94,11 @@ pub struct RerankConfig {
     pub aug_views: usize,
 }
 
+/// Name of the fused selection among a run's alternative models.
+pub const FUSED: &str = "fused";
+/// Name of the pure (logit) selection among a run's alternative models.
+pub const RERANKED: &str = "reranked";
+
 /// The validation ranking whose R@1 (then mAP) selects an RRT run's epoch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -665,6 +670,12 @@ impl Task for RerankTask<'_> {
             score: match self.cfg.select {
                 Selection::Reranked => selection_score(&rm),
                 Selection::Fused => selection_score(&fm),
+            },
+            // The other ranking keeps its own best epoch of the same
+            // trajectory (`model-fused.safetensors` beside a pure run).
+            alt: match self.cfg.select {
+                Selection::Reranked => vec![(FUSED, selection_score(&fm))],
+                Selection::Fused => vec![(RERANKED, selection_score(&rm))],
             },
         }))
     }

@@ -23,6 +23,7 @@
 //! equals an uninterrupted one bit for bit. A non-finite loss stops the run
 //! with a message; the last good checkpoint stays.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -63,6 +64,10 @@ struct State {
     /// The best validated epoch so far (runs whose task validates).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     best: Option<Best>,
+    /// The best epoch under each alternative selection
+    /// ([`Validation::alt`]).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    alt_best: BTreeMap<String, Best>,
 }
 
 /// The epoch whose validation score is highest so far and its weights.
@@ -95,6 +100,16 @@ impl RunDir {
             }
         } else {
             write_json(&path, config)?;
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    /// An existing run folder, read as it is (no configuration check).
+    pub fn open_existing(dir: &Path) -> Result<Self> {
+        if !dir.join("config.json").is_file() {
+            bail!("{}: not a run folder (no config.json)", dir.display());
         }
         Ok(Self {
             dir: dir.to_path_buf(),
@@ -134,6 +149,24 @@ impl RunDir {
     /// The best validated epoch of the run, if its task validates.
     pub fn best(&self) -> Result<Option<Best>> {
         Ok(self.read_state()?.and_then(|s| s.best))
+    }
+
+    /// The best epoch under the alternative selection `name`.
+    pub fn alt_best(&self, name: &str) -> Result<Option<Best>> {
+        Ok(self
+            .read_state()?
+            .and_then(|s| s.alt_best.get(name).cloned()))
+    }
+
+    /// The final model under the alternative selection `name`.
+    pub fn alt_model_path(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("model-{name}.safetensors"))
+    }
+
+    fn alt_best_path(&self, name: &str, epoch: usize) -> PathBuf {
+        self.dir
+            .join("ckpt")
+            .join(format!("best-{name}-epoch-{epoch:04}.safetensors"))
     }
 
     fn best_path(&self, epoch: usize) -> PathBuf {
@@ -252,6 +285,10 @@ pub trait Task {
 pub struct Validation {
     pub terms: Vec<(&'static str, f64)>,
     pub score: f64,
+    /// Scores of alternative selections of the same trajectory (e.g. an
+    /// RRT's fused ranking beside its pure one): each keeps its own best
+    /// epoch, written as `model-<name>.safetensors` when the run finishes.
+    pub alt: Vec<(&'static str, f64)>,
 }
 
 /// How long and what to train.
@@ -333,12 +370,17 @@ pub fn fit<T: Task>(
         // Nothing left to train (0 epochs, or interrupted after the last
         // checkpoint): the current model (or the best validated) is the result.
         let best = state.as_ref().and_then(|s| s.best.clone());
-        save_final(run, model, spec, best.as_ref())?;
+        let alt_best = state
+            .as_ref()
+            .map(|s| s.alt_best.clone())
+            .unwrap_or_default();
+        save_final(run, model, spec, best.as_ref(), &alt_best)?;
         run.write_state(&State {
             epochs_done: start,
             checkpoint: state.map(|s| s.checkpoint).unwrap_or_default(),
             finished: true,
             best,
+            alt_best,
         })?;
     }
     model.vs.unfreeze();
@@ -483,7 +525,10 @@ fn record_epoch(
     for (k, m) in &stats.means {
         rec[*k] = json!(m);
     }
-    let previous = run.read_state()?.and_then(|s| s.best);
+    let prev_state = run.read_state()?;
+    let previous = prev_state.as_ref().and_then(|s| s.best.clone());
+    let prev_alt = prev_state.map(|s| s.alt_best).unwrap_or_default();
+    let mut alt_best = prev_alt.clone();
     let mut best = previous.clone();
     if let Some(v) = val {
         for (k, t) in &v.terms {
@@ -502,6 +547,20 @@ fn record_epoch(
                 weights: rel(&run.dir, &p),
             });
         }
+        for &(name, score) in &v.alt {
+            if alt_best.get(name).is_none_or(|b| score > b.score) {
+                let p = run.alt_best_path(name, epoch);
+                epirank_model::weights::save_atomic(&model.vs, &p)?;
+                alt_best.insert(
+                    name.to_string(),
+                    Best {
+                        epoch,
+                        score,
+                        weights: rel(&run.dir, &p),
+                    },
+                );
+            }
+        }
     }
     let ck = run.ckpt(epoch);
     epirank_model::weights::write_named_atomic(&opt.checkpoint_tensors(), &ck)?;
@@ -515,6 +574,7 @@ fn record_epoch(
         checkpoint: rel(&run.dir, &ck),
         finished: false,
         best: best.clone(),
+        alt_best: alt_best.clone(),
     })?;
     // Keep the last two checkpoints and the best validated weights.
     if epoch >= 2 {
@@ -522,6 +582,14 @@ fn record_epoch(
     }
     if let (Some(old), Some(new)) = (&previous, &best) {
         if old.weights != new.weights {
+            std::fs::remove_file(run.dir.join(&old.weights)).ok();
+        }
+    }
+    for (name, old) in &prev_alt {
+        if alt_best
+            .get(name)
+            .is_some_and(|new| new.weights != old.weights)
+        {
             std::fs::remove_file(run.dir.join(&old.weights)).ok();
         }
     }
@@ -542,25 +610,38 @@ fn record_epoch(
         stats.wall_s
     ));
     if finished {
-        save_final(run, model, spec, best.as_ref())?;
+        save_final(run, model, spec, best.as_ref(), &alt_best)?;
         run.write_state(&State {
             epochs_done: epoch + 1,
             checkpoint: rel(&run.dir, &ck),
             finished: true,
             best,
+            alt_best,
         })?;
     }
     Ok(())
 }
 
 /// Writes `model.safetensors`: the best validated epoch's weights when the
-/// task validates (loaded into `model` too), else the current ones.
+/// task validates (loaded into `model` too), else the current ones; first
+/// `model-<name>.safetensors` for each alternative selection.
 fn save_final(
     run: &RunDir,
     model: &mut RetrievalModel,
     spec: &FitSpec,
     best: Option<&Best>,
+    alt_best: &BTreeMap<String, Best>,
 ) -> Result<()> {
+    for (name, b) in alt_best {
+        let p = run.dir.join(&b.weights);
+        load_strict(&mut model.vs, &p, "", &LoadOptions::default())
+            .with_context(|| format!("loading the best {name} epoch from {}", p.display()))?;
+        let selected = json!({"epoch": b.epoch, "score": b.score, "selection": name});
+        model.save(
+            &run.alt_model_path(name),
+            json!({"run": run.dir, "epochs": spec.epochs, "selected": selected}),
+        )?;
+    }
     if let Some(b) = best {
         let p = run.dir.join(&b.weights);
         load_strict(&mut model.vs, &p, "", &LoadOptions::default())
@@ -599,6 +680,7 @@ mod tests {
             Ok(self.val_scores.as_ref().map(|v| Validation {
                 terms: vec![("score", v[self.epoch])],
                 score: v[self.epoch],
+                alt: vec![("alt", -v[self.epoch])],
             }))
         }
         fn batches(&mut self, e: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Vec<i64>>> {
@@ -701,7 +783,40 @@ mod tests {
                 n.starts_with("best-").then_some(n)
             })
             .collect();
-        assert_eq!(bests, vec!["best-epoch-0001.safetensors".to_string()]);
+        let mut bests = bests;
+        bests.sort();
+        assert_eq!(
+            bests,
+            vec![
+                "best-alt-epoch-0000.safetensors".to_string(),
+                "best-epoch-0001.safetensors".to_string()
+            ]
+        );
+        // The alternative selection (scripted −score: best at epoch 0) kept
+        // its own epoch across the resume, as model-alt.safetensors.
+        assert_eq!(rd.alt_best("alt").unwrap().unwrap().epoch, 0);
+        let mut one = model();
+        fit(
+            &RunDir::open(&dir.path().join("one"), &json!({"what": "one"})).unwrap(),
+            &mut one,
+            &mut toy(None),
+            &spec(1, None),
+            "one",
+        )
+        .unwrap();
+        let mut alt = model();
+        epirank_model::weights::load_strict(
+            &mut alt.vs,
+            &rd.alt_model_path("alt"),
+            "",
+            &LoadOptions::default(),
+        )
+        .unwrap();
+        let d1 = (remap_w(&alt) - remap_w(&one))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert_eq!(d1, 0.0, "model-alt.safetensors");
         // The saved model, and a finished run opened again, are that epoch.
         let mut saved = model();
         epirank_model::weights::load_strict(

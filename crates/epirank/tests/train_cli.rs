@@ -180,7 +180,7 @@ fn train_resume_and_table1() {
     assert!(out.contains("table1.md"), "{out}");
     let summary = json(&t1.join("summary.json"));
     let rows = summary["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 16);
+    assert_eq!(rows.len(), 18);
     for r in rows {
         for k in [
             "method",
@@ -199,7 +199,7 @@ fn train_resume_and_table1() {
         let rrt = r["method"].as_str().unwrap().starts_with("rrt");
         assert_eq!(r["epipolar_agreement"].is_null(), !rrt, "{r}");
         // The epipolar rows chose λ on validation among the preset's three.
-        if ["rrt-epi", "rrt-maxepi"].contains(&r["method"].as_str().unwrap()) {
+        if ["rrt-epi", "rrt-maxepi", "rrt-fused-epi"].contains(&r["method"].as_str().unwrap()) {
             let tried = r["lambda_val"].as_array().unwrap();
             assert_eq!(tried.len(), 3, "{r}");
             let score = |t: &Value| t["val_score"].as_f64().unwrap_or(f64::NEG_INFINITY);
@@ -265,9 +265,20 @@ fn demo_runs_and_reruns_from_what_is_done() {
             "global-pretrained",
             "global-trained",
             "rrt-frozen",
-            "rrt-epi",
-            "rrt-fused"
+            "rrt-epi"
         ]
+    );
+    // The shipped reranker was trained on the default benchmark's
+    // instances: on another test split it is not evaluated, and says why
+    // (or, in a tree without one, that it is not there).
+    let why = if epirank_train::experiment::default_shipped().is_file() {
+        "not this test split"
+    } else {
+        "not found"
+    };
+    assert!(
+        text.contains("shipped reranker skipped") && text.contains(why),
+        "{text}"
     );
     for r in summary["rows"].as_array().unwrap() {
         let r1 = r["R@1"].as_f64().unwrap();
@@ -285,4 +296,88 @@ fn demo_runs_and_reruns_from_what_is_done() {
             .collect::<Vec<_>>()
     };
     assert_eq!(rows(&json(&out.join("summary.json"))), rows(&summary));
+
+    // A reranker trained on this data, exported and shipped to the demo:
+    // evaluated on the same test split as three more rows.
+    let run = dir.path().join("r");
+    let data = out.join("retrieve");
+    let global = out.join("rows/seed-0/global-trained/run");
+    ok(&[
+        "train",
+        "rerank",
+        "--data",
+        s(&data),
+        "--global",
+        s(&global),
+        "--out",
+        s(&run),
+        "--epochs",
+        "1",
+        "--cache-dir",
+        s(&out.join("cache")),
+    ]);
+    let ship = dir.path().join("ship.safetensors");
+    let text = ok(&[
+        "model",
+        "export-reranker",
+        "--run",
+        s(&run),
+        "--out",
+        s(&ship),
+        "--made-by",
+        "epirank train rerank …",
+    ]);
+    assert!(text.contains("fusion w"), "{text}");
+    let side = json(&dir.path().join("ship.safetensors.json"));
+    assert_eq!(side["provenance"]["commands"][0], "epirank train rerank …");
+    assert!(side["provenance"]["validation"]["val_fused_R@1"].is_number());
+    // No backbone in it.
+    let names = epirank_model::weights::read_tensors(&ship).unwrap();
+    assert!(names.keys().all(|k| !k.starts_with("backbone.")));
+    assert!(names.keys().any(|k| k.starts_with("matcher.")));
+    let mut with = args.to_vec();
+    with.extend(["--shipped", s(&ship)]);
+    ok(&with);
+    let summary = json(&out.join("summary.json"));
+    let methods: Vec<&str> = summary["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        methods[4..],
+        ["global-shipped", "rrt-shipped", "rrt-fused-shipped"]
+    );
+    // Its global row is the trained global head's (the shipped run kept
+    // that head frozen) and the table labels the rows.
+    assert_eq!(summary["rows"][4]["R@1"], summary["rows"][1]["R@1"]);
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(table.contains("Shipped RRT fused with global"), "{table}");
+    // A reranker trained on another backbone than the installed one is
+    // refused, naming both fingerprints.
+    let mut side = side;
+    side["backbone"] = serde_json::json!("0000000000000000");
+    std::fs::write(
+        dir.path().join("ship.safetensors.json"),
+        serde_json::to_string(&side).unwrap(),
+    )
+    .unwrap();
+    let err = fails(&with);
+    assert!(err.contains("fingerprint 0000000000000000"), "{err}");
+    // A shipped reranker named explicitly but made for another test split
+    // is an error, not a skip.
+    let other = dir.path().join("other");
+    let mut bad = vec![
+        "demo",
+        "--out",
+        s(&other),
+        "--instances-per-category",
+        "3",
+        "--rrt-epochs",
+        "1",
+    ];
+    bad.extend(["--shipped", s(&ship)]);
+    let err = fails(&bad);
+    assert!(err.contains("not this test split"), "{err}");
 }

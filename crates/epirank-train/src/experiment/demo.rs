@@ -1,13 +1,17 @@
 //! The demo: the paper's claim end to end on 2 CPU cores, on cached
-//! frozen-backbone features. Generates a small synthetic CO3D-Retrieve,
-//! extracts the pretrained EfficientNet-Lite0 maps once, then runs five
-//! Table 1 rows with the `cpu` preset: the pretrained global descriptor; a
-//! trained global head; an RRT trained without and with the Epipolar Loss
-//! (same budget, same seed), reranking each query's global top-K; and the
-//! RRT fused with the global similarity (`rrt-fused`, chosen on validation). Writes
-//! `summary.json`, `table.md` and each row's `metrics.json`. Re-running
-//! reuses every stage already done (synth, manifests, caches, trained rows;
-//! an interrupted training resumes from its last epoch).
+//! frozen-backbone features. Generates the synthetic CO3D-Retrieve
+//! benchmark, extracts the pretrained EfficientNet-Lite0 maps once, then
+//! runs four Table 1 rows live with the `cpu` preset — the pretrained global
+//! descriptor; a trained global head; an RRT trained without and with the
+//! Epipolar Loss (same budget, same seed, λ the preset's), reranking each
+//! query's global top-K — and evaluates the reranker the repository ships
+//! ([`crate::shipped`]: trained beyond the demo's budget, on more training
+//! instances of the same generation, never on these test instances) on the
+//! same test split: its global ranking, its RRT alone and fused with the
+//! global similarity. Writes `summary.json`, `table.md` and each row's
+//! `metrics.json`. Re-running reuses every stage already done (synth,
+//! manifests, caches, trained rows; an interrupted training resumes from
+//! its last epoch).
 
 use std::path::PathBuf;
 
@@ -20,6 +24,7 @@ use tch::Device;
 
 use super::{run_row, table1_markdown, Method, PresetName, SettingData};
 use crate::output::{emit, write_atomic, write_json, Bar};
+use crate::shipped::{check_test_split, shipped_rows};
 
 /// What the demo runs.
 #[derive(Debug, Clone)]
@@ -32,7 +37,20 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Epochs of each RRT (default: the cpu preset's; the same for every RRT row).
     pub rrt_epochs: Option<usize>,
+    /// The shipped reranker to evaluate beside the live rows, and whether
+    /// it must be (`false`: skipped with a note when missing or trained
+    /// on another test split's data).
+    pub shipped: Option<PathBuf>,
+    pub shipped_required: bool,
     pub device: Device,
+}
+
+/// The reranker the repository ships (`models/`, see its README there).
+pub fn default_shipped() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../models/rrt-fused-synth1000.safetensors"
+    ))
 }
 
 fn stage(name: &str) {
@@ -77,10 +95,34 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
     let mut preset = PresetName::Cpu.preset();
     let sd = SettingData::load(&ret, &out.join("cache"), false, preset.val, cfg.device)?;
 
-    stage("4/4 Table 1 rows on the cached features (cpu preset)");
+    // A shipped reranker made for another test split is refused before
+    // anything trains (or skipped with a note when it was not asked for).
+    let shipped = match &cfg.shipped {
+        Some(p) => {
+            let ok = if p.is_file() {
+                check_test_split(&sd, p).map(|_| ())
+            } else {
+                Err(anyhow::anyhow!("{} not found", p.display()))
+            };
+            match ok {
+                Ok(()) => Some(p.clone()),
+                Err(e) if !cfg.shipped_required => {
+                    emit(&format!("shipped reranker skipped: {e:#}\n"));
+                    None
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        None => None,
+    };
+
+    stage("4/4 Table 1 rows on the cached features (cpu preset), then the shipped reranker");
     if let Some(e) = cfg.rrt_epochs {
+        preset.rrt.optim = preset.rrt.optim.stretched(preset.rrt.epochs, e);
         preset.rrt.epochs = e;
     }
+    // One λ, the preset's (Table 1 chooses it on validation among three).
+    preset.lambdas = vec![preset.rrt.lambda];
     let group = out.join("rows").join(format!("seed-{}", cfg.seed));
     let mut rows = Vec::new();
     for m in [
@@ -88,13 +130,22 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
         Method::GlobalTrained,
         Method::RrtFrozen,
         Method::RrtEpi,
-        Method::RrtFused,
     ] {
         let mut r = run_row(&sd, &preset, m, cfg.seed, &group)?;
         if m == Method::GlobalPretrained {
             r["wall_s"] = json!(r["wall_s"].as_f64().unwrap_or(0.0) + sd.extract_s);
         }
         rows.push(r);
+    }
+    if let Some(path) = &shipped {
+        emit(&format!("== shipped reranker {}\n", path.display()));
+        rows.extend(shipped_rows(
+            &sd,
+            path,
+            preset.k,
+            preset.agreement_pairs,
+            cfg.seed,
+        )?);
     }
     let summary = json!({ "rows": rows, "preset": preset.name });
     write_json(&out.join("summary.json"), &summary)?;

@@ -38,7 +38,7 @@ mod stage;
 mod table;
 
 pub use data::SettingData;
-pub use demo::{demo, DemoConfig};
+pub use demo::{default_shipped, demo, DemoConfig};
 pub use preset::{Preset, PresetName};
 pub use rows::{global_model, rrt_model, run_row, Globals, Method};
 pub use stage::{

@@ -19,7 +19,7 @@ use crate::extract::lite0_weights;
 use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
 use crate::output::{emit, write_json};
 use crate::rerank::{
-    trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, RerankVal, Selection, Stage,
+    trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, RerankVal, Selection, Stage, FUSED,
 };
 use crate::run::{fit, FitSpec, RunDir};
 use crate::split::MIN_INSTANCES_FOR_VAL;
@@ -36,14 +36,16 @@ pub enum Method {
     RrtEpeOracle,
     RrtEpi,
     RrtMaxepi,
-    /// Beyond the paper: `rrt-frozen`'s training, its logit fused with the
-    /// global similarity (`cos / τ + w · logit`), the epoch and `w` chosen
-    /// on the fused validation ranking.
+    /// Beyond the paper: `rrt-frozen`'s training (the same run), its logit
+    /// fused with the global similarity (`cos / τ + w · logit`), the epoch
+    /// and `w` chosen on the fused validation ranking.
     RrtFused,
+    /// `rrt-fused` trained with λ·L_EPI (λ on validation).
+    RrtFusedEpi,
 }
 
 impl Method {
-    pub const ALL: [Method; 8] = [
+    pub const ALL: [Method; 9] = [
         Method::GlobalPretrained,
         Method::GlobalTrained,
         Method::RrtFrozen,
@@ -52,6 +54,7 @@ impl Method {
         Method::RrtEpi,
         Method::RrtMaxepi,
         Method::RrtFused,
+        Method::RrtFusedEpi,
     ];
 
     pub fn name(self) -> &'static str {
@@ -64,6 +67,7 @@ impl Method {
             Method::RrtEpi => "rrt-epi",
             Method::RrtMaxepi => "rrt-maxepi",
             Method::RrtFused => "rrt-fused",
+            Method::RrtFusedEpi => "rrt-fused-epi",
         }
     }
 
@@ -78,6 +82,7 @@ impl Method {
             Method::RrtEpi => "RRT w/ Epipolar Loss",
             Method::RrtMaxepi => "RRT w/ Max-Epipolar Loss",
             Method::RrtFused => "RRT (frozen) fused with global, w on val",
+            Method::RrtFusedEpi => "RRT w/ Epipolar Loss fused with global, w on val",
         }
     }
 
@@ -108,6 +113,11 @@ impl Method {
             }),
             Method::RrtMaxepi => Some(RerankConfig {
                 epi: EpiLoss::MaxEpi,
+                ..base
+            }),
+            Method::RrtFusedEpi => Some(RerankConfig {
+                epi: EpiLoss::Epi,
+                select: Selection::Fused,
                 ..base
             }),
         }
@@ -248,7 +258,8 @@ pub fn rrt_model(
     };
     let mut task =
         RerankTask::new(cfg.clone(), &sd.train, &globals.train, images)?.with_validation(val);
-    if cfg.aug_views > 0 {
+    // A finished run only loads its model: no views to build.
+    if cfg.aug_views > 0 && !run.finished() {
         if finetune {
             bail!("augmented views (aug_views) are for the frozen stage; the finetune stage augments in the loop");
         }
@@ -375,7 +386,22 @@ fn rrt_row(
             )?;
             (m, r, None)
         }
-        Method::RrtEpi | Method::RrtMaxepi if preset.lambdas.len() > 1 => {
+        Method::RrtFused => {
+            // The same trajectory as rrt-frozen (same config but for the
+            // selection): its run keeps the best fused epoch beside the best
+            // pure one.
+            let (_, frun) = frozen()?;
+            let p = frun.alt_model_path(FUSED);
+            if !p.is_file() {
+                bail!(
+                    "{}: no fused selection in this rrt-frozen run (made by an older epirank); delete {} to retrain it",
+                    p.display(),
+                    frun.dir.display()
+                );
+            }
+            (RetrievalModel::load(&p, sd.device())?, frun, None)
+        }
+        Method::RrtEpi | Method::RrtMaxepi | Method::RrtFusedEpi if preset.lambdas.len() > 1 => {
             // λ chosen on validation: one run per value, the best validated kept.
             let init = RunDir::model_path_of(&gpath);
             let mut best: Option<(RetrievalModel, RunDir, f64, f64)> = None;
@@ -420,7 +446,7 @@ fn rrt_row(
     let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
     let test = finetuned.as_ref().unwrap_or(&sd.test);
     let rescored = rescore(&m, test, &globals.test, preset.k, None, cfg.epe, seed)?;
-    let (score, fusion_w) = if method == Method::RrtFused {
+    let (score, fusion_w) = if matches!(method, Method::RrtFused | Method::RrtFusedEpi) {
         if sd.val_queries == 0 {
             bail!("rrt-fused chooses its weight on the validation split, and this training split has too few instances to carve one (at least {MIN_INSTANCES_FOR_VAL} are needed)");
         }
@@ -440,10 +466,16 @@ fn rrt_row(
     };
     let rm = rescored.metrics(&test.labels, &KS, score)?;
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
-    let wall = logged_seconds(&run) + t1.elapsed().as_secs_f64();
+    // rrt-fused shares rrt-frozen's training: its time is counted there.
+    let (train_s, selected) = if method == Method::RrtFused {
+        (0.0, run.alt_best(FUSED)?)
+    } else {
+        (logged_seconds(&run), run.best()?)
+    };
+    let wall = train_s + t1.elapsed().as_secs_f64();
     let mut r = row_json(method, sd.setting, seed, &rm, agree, wall);
     r["global"] = rescored.global_metrics(&test.labels, &KS)?.to_json();
-    r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
+    r["selected_epoch"] = json!(selected.map(|b| b.epoch));
     r["fusion_w"] = json!(fusion_w);
     r["lambda"] = json!(lambda);
     if !lambda_val.is_empty() {

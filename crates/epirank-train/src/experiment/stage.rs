@@ -12,7 +12,7 @@ use tch::Device;
 
 use super::{global_model, rrt_model, Globals, PresetName, SettingData, KS};
 use crate::cache::finetuned_test_cache;
-use crate::evaluate::{attention_agreement, evaluate_reranking};
+use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::global::{global_descriptors, GlobalConfig};
 use crate::output::write_json;
 use crate::rerank::{EpiLoss, RerankConfig, Stage};
@@ -144,10 +144,32 @@ pub fn train_rerank(
     let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
     let test = finetuned.as_ref().unwrap_or(&sd.test);
     let k = k.unwrap_or(preset.k);
-    let (gmet, rmet) = evaluate_reranking(&m, test, &globals.test, k, &KS, cfg.epe, r.seed)?;
+    let rescored = rescore(&m, test, &globals.test, k, None, cfg.epe, r.seed)?;
+    let (gmet, rmet) = (
+        rescored.global_metrics(&test.labels, &KS)?,
+        rescored.metrics(&test.labels, &KS, Score::Logit)?,
+    );
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, r.seed)?;
     let mut v = rmet.to_json();
     v["global"] = gmet.to_json();
+    // The fused score with its weight chosen on validation (never on test).
+    if sd.val_queries > 0 && cfg.stage == Stage::Frozen {
+        let val = rescore(
+            &m,
+            &sd.val,
+            &globals.val,
+            preset.k,
+            Some(sd.val_queries),
+            cfg.epe,
+            r.seed,
+        )?;
+        let (w, _) = val.best_fusion(&sd.val.labels, &KS)?;
+        let mut f = rescored
+            .metrics(&test.labels, &KS, Score::Fused { w })?
+            .to_json();
+        f["w"] = json!(w);
+        v["fused"] = f;
+    }
     v["method"] = json!(method_name(cfg));
     v["setting"] = json!(sd.setting);
     v["seed"] = json!(r.seed);

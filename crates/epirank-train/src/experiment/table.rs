@@ -126,15 +126,31 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> Strin
         s += "---|---|---|---|---|";
     }
     s += "---|\n";
-    for method in Method::ALL {
-        let mine: Vec<&Value> = rows
-            .iter()
-            .filter(|r| r["method"] == method.name())
-            .collect();
+    // The Table 1 rows in the paper's order, then any other rows (e.g. the
+    // demo's shipped reranker) under their own `label`, in order.
+    let mut groups: Vec<(String, Vec<&Value>)> = Method::ALL
+        .iter()
+        .map(|m| {
+            let mine = rows.iter().filter(|r| r["method"] == m.name()).collect();
+            (m.label().to_string(), mine)
+        })
+        .collect();
+    for r in rows {
+        let name = r["method"].as_str().unwrap_or("?");
+        if Method::ALL.iter().any(|m| m.name() == name) {
+            continue;
+        }
+        let label = r["label"].as_str().unwrap_or(name).to_string();
+        match groups.iter_mut().find(|g| g.0 == label) {
+            Some(g) => g.1.push(r),
+            None => groups.push((label, vec![r])),
+        }
+    }
+    for (label, mine) in groups {
         if mine.is_empty() {
             continue;
         }
-        s += &format!("| {} |", method.label());
+        s += &format!("| {label} |");
         let of = |st: &str| -> Vec<&Value> {
             mine.iter()
                 .copied()
@@ -188,5 +204,13 @@ mod tests {
         assert!(line.contains("81.00 ± 1.41"), "{line}");
         assert!(line.contains("70.00 ± 0.00"), "{line}");
         assert!(!t.contains("RRT"), "rows without results are left out");
+        // Rows of other methods come last under their own label.
+        let mut more = rows.clone();
+        let mut x = r("rrt-fused-shipped", "full", 0, 90.0);
+        x["label"] = json!("Shipped reranker");
+        more.insert(0, x);
+        let t = table1_markdown(&more, &["full", "masked"], 1);
+        let last = t.lines().rfind(|l| l.starts_with("| ")).unwrap();
+        assert!(last.starts_with("| Shipped reranker | 90.00"), "{t}");
     }
 }

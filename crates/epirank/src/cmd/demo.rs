@@ -1,5 +1,6 @@
 //! `epirank demo`: synth → CO3D-Retrieve → frozen Lite0 features → the
-//! global rows and an RRT without/with the Epipolar Loss, through
+//! global rows and an RRT without/with the Epipolar Loss, then the shipped
+//! reranker on the same test split, through
 //! `epirank_train::experiment::demo` (resumable stage by stage).
 
 use std::path::PathBuf;
@@ -7,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use clap::Args;
-use epirank_train::experiment::{demo, DemoConfig};
+use epirank_train::experiment::{default_shipped, demo, DemoConfig};
 use epirank_train::output::emit;
 
 use crate::device::DeviceOpts;
@@ -17,8 +18,9 @@ pub struct DemoArgs {
     /// Run directory.
     #[arg(long, default_value = "runs/demo")]
     out: PathBuf,
-    /// Instances per category of the synthetic benchmark (10 categories).
-    #[arg(long, default_value_t = 12)]
+    /// Instances per category of the synthetic benchmark (10 categories; 40 is the default benchmark,
+    /// the test split the shipped reranker is evaluated on).
+    #[arg(long, default_value_t = 40)]
     instances_per_category: usize,
     /// Seed of data, initialisation and sampling.
     #[arg(long, default_value_t = 0)]
@@ -26,6 +28,12 @@ pub struct DemoArgs {
     /// Epochs of each RRT (default: the cpu preset's; the same for every RRT row).
     #[arg(long)]
     rrt_epochs: Option<usize>,
+    /// The shipped reranker to evaluate beside the live rows (default: the repository's models/).
+    #[arg(long)]
+    shipped: Option<PathBuf>,
+    /// Do not evaluate a shipped reranker.
+    #[arg(long, conflicts_with = "shipped")]
+    no_shipped: bool,
     #[command(flatten)]
     device: DeviceOpts,
 }
@@ -38,6 +46,12 @@ pub fn run(args: DemoArgs) -> Result<()> {
         instances_per_category: args.instances_per_category,
         seed: args.seed,
         rrt_epochs: args.rrt_epochs,
+        shipped_required: args.shipped.is_some(),
+        shipped: if args.no_shipped {
+            None
+        } else {
+            Some(args.shipped.unwrap_or_else(default_shipped))
+        },
         device: args.device.resolve()?,
     })?;
     emit(&format!(

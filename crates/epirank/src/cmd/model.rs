@@ -44,6 +44,18 @@ enum ModelCommand {
         #[command(flatten)]
         device: DeviceOpts,
     },
+    /// Write a finished `train rerank` run's heads and RRT (no backbone) as a shipped reranker.
+    ExportReranker {
+        /// The finished run folder (frozen stage, validated).
+        #[arg(long)]
+        run: PathBuf,
+        /// Output safetensors (a .json sidecar is written beside it).
+        #[arg(long)]
+        out: PathBuf,
+        /// The commands that made the run, recorded in the sidecar (repeatable).
+        #[arg(long = "made-by")]
+        made_by: Vec<String>,
+    },
 }
 
 const MATCHER: &str = "matcher.";
@@ -110,6 +122,23 @@ fn input(x: &BTreeMap<String, Tensor>, name: &str, path: &Path) -> Result<Tensor
 
 pub fn run(args: ModelArgs) -> Result<()> {
     match args.command {
+        ModelCommand::ExportReranker { run, out, made_by } => {
+            let config: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(run.join("config.json"))
+                    .with_context(|| format!("reading {}/config.json", run.display()))?,
+            )?;
+            let provenance = serde_json::json!({ "commands": made_by, "run_config": config });
+            let info = epirank_train::shipped::export_reranker(&run, &out, provenance)?;
+            let bytes = std::fs::metadata(&out)?.len();
+            emit(&format!(
+                "wrote {} ({:.1} MB; fusion w {} chosen on validation, epoch {})\n",
+                out.display(),
+                bytes as f64 / 1e6,
+                info.fusion_w,
+                info.provenance["selected_epoch"]
+            ));
+            Ok(())
+        }
         ModelCommand::RrtForward {
             weights,
             input: xpath,
