@@ -15,7 +15,7 @@ use crate::cache::finetuned_test_cache;
 use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::global::{global_descriptors, GlobalConfig};
 use crate::output::write_json;
-use crate::rerank::{EpiLoss, RerankConfig, Stage};
+use crate::rerank::{EpiLoss, RerankConfig, Stage, FUSED};
 use crate::run::RunDir;
 
 /// Where and on what a stage trains.
@@ -152,10 +152,21 @@ pub fn train_rerank(
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, r.seed)?;
     let mut v = rmet.to_json();
     v["global"] = gmet.to_json();
-    // The fused score with its weight chosen on validation (never on test).
+    // The fused score with its weight chosen on validation (never on test),
+    // from the epoch selected on the fused validation ranking where the run
+    // kept one (`model-fused.safetensors`), else from the run's model.
     if sd.val_queries > 0 && cfg.stage == Stage::Frozen {
+        let alt = run.alt_best(FUSED)?;
+        let fm = match &alt {
+            Some(_) => Some(RetrievalModel::load(
+                &run.alt_model_path(FUSED),
+                sd.train.maps.device(),
+            )?),
+            None => None,
+        };
+        let fm_ref = fm.as_ref().unwrap_or(&m);
         let val = rescore(
-            &m,
+            fm_ref,
             &sd.val,
             &globals.val,
             preset.k,
@@ -164,10 +175,15 @@ pub fn train_rerank(
             r.seed,
         )?;
         let (w, _) = val.best_fusion(&sd.val.labels, &KS)?;
-        let mut f = rescored
+        let on_test = match &fm {
+            Some(fm) => rescore(fm, test, &globals.test, k, None, cfg.epe, r.seed)?,
+            None => rescored,
+        };
+        let mut f = on_test
             .metrics(&test.labels, &KS, Score::Fused { w })?
             .to_json();
         f["w"] = json!(w);
+        f["selected_epoch"] = json!(alt.map_or(run.best()?.map(|b| b.epoch), |b| Some(b.epoch)));
         v["fused"] = f;
     }
     v["method"] = json!(method_name(cfg));
