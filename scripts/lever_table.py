@@ -19,14 +19,20 @@ def row(arg):
     log = [json.loads(l) for l in (d / "log.jsonl").read_text().splitlines() if l.strip()]
     cfg = json.loads((d / "config.json").read_text())
     m = json.loads((d / "metrics.json").read_text()) if (d / "metrics.json").exists() else None
-    pure = max(log, key=lambda r: (r["val_R@1"], r["val_mAP"]))
-    fused = max(log, key=lambda r: r["val_fused_R@1"])
+    # The epochs the run selected (state.json; ties broken as the run broke
+    # them), else the first best epoch in the log.
+    state = json.loads((d / "state.json").read_text()) if (d / "state.json").exists() else {}
+    by_epoch = {r["epoch"]: r for r in log}
+    pure = by_epoch.get((state.get("best") or {}).get("epoch")) or max(
+        log, key=lambda r: (r["val_R@1"], r["val_mAP"]))
+    fused = by_epoch.get(((state.get("alt_best") or {}).get("fused") or {}).get("epoch")) or max(
+        log, key=lambda r: r["val_fused_R@1"])
     cells = [
         label or d.name,
         f"{len(log)} ({log[-1]['global_step']} steps)",
-        f"{log[0]['val_global_R@1']:.0f}",
-        f"{pure['val_R@1']:.0f} (ep {pure['epoch'] + 1})",
-        f"{fused['val_fused_R@1']:.0f} (ep {fused['epoch'] + 1}, w {fused['val_fused_w']:g})",
+        f"{log[0]['val_global_R@1']:.1f}",
+        f"{pure['val_R@1']:.1f} (ep {pure['epoch'] + 1})",
+        f"{fused['val_fused_R@1']:.1f} (ep {fused['epoch'] + 1}, w {fused['val_fused_w']:g})",
         f"{log[-1]['val_pair_loss']:.2f}",
     ]
     if m:
