@@ -109,8 +109,9 @@ pub fn export_reranker(run: &Path, out: &Path, mut provenance: Value) -> Result<
     Ok(info)
 }
 
-/// Loads a shipped reranker onto the pretrained Lite0 backbone.
-pub fn load_reranker(path: &Path, device: Device) -> Result<(RetrievalModel, ShippedInfo)> {
+/// Reads and checks the sidecar of the shipped reranker at `path`: it must
+/// parse as a [`ShippedInfo`] of this epirank's format.
+pub fn read_info(path: &Path) -> Result<ShippedInfo> {
     let side = epirank_model::model::sidecar_path(path);
     let text = std::fs::read_to_string(&side).with_context(|| {
         format!(
@@ -127,6 +128,12 @@ pub fn load_reranker(path: &Path, device: Device) -> Result<(RetrievalModel, Shi
             info.format
         );
     }
+    Ok(info)
+}
+
+/// Loads a shipped reranker onto the pretrained Lite0 backbone.
+pub fn load_reranker(path: &Path, device: Device) -> Result<(RetrievalModel, ShippedInfo)> {
+    let info = read_info(path)?;
     let mut m = RetrievalModel::new(info.config, device);
     m.load_backbone(&lite0_weights()?)?;
     let fp = backbone_fingerprint(&m)?;
@@ -151,15 +158,7 @@ pub fn load_reranker(path: &Path, device: Device) -> Result<(RetrievalModel, Shi
 /// instances are then disjoint from these test instances by construction),
 /// in the full setting. Reads the sidecar only.
 pub fn check_test_split(sd: &crate::experiment::SettingData, path: &Path) -> Result<ShippedInfo> {
-    let side = epirank_model::model::sidecar_path(path);
-    let text = std::fs::read_to_string(&side).with_context(|| {
-        format!(
-            "reading {} (a shipped reranker has a .json sidecar)",
-            side.display()
-        )
-    })?;
-    let info: ShippedInfo = serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a shipped reranker's sidecar", side.display()))?;
+    let info = read_info(path)?;
     let trained_test = info.provenance["run_config"]["data"]["test_hash"].as_str();
     if trained_test != Some(sd.test_manifest.hash.as_str()) {
         bail!(
@@ -240,4 +239,40 @@ pub fn shipped_rows(
             v
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_sidecar(dir: &Path, format: &str) -> std::path::PathBuf {
+        let path = dir.join("r.safetensors");
+        let info = ShippedInfo {
+            format: format.into(),
+            config: ModelConfig::default(),
+            fusion_w: 0.5,
+            backbone: "0123456789abcdef".into(),
+            provenance: serde_json::json!({}),
+        };
+        let side = epirank_model::model::sidecar_path(&path);
+        std::fs::write(&side, serde_json::to_string(&info).unwrap()).unwrap();
+        path
+    }
+
+    #[test]
+    fn sidecar_of_another_format_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = write_sidecar(dir.path(), FORMAT);
+        assert_eq!(read_info(&ok).unwrap().fusion_w, 0.5);
+        let sub = dir.path().join("old");
+        std::fs::create_dir(&sub).unwrap();
+        let old = write_sidecar(&sub, "epirank-shipped-reranker/0");
+        let e = format!("{:#}", read_info(&old).unwrap_err());
+        assert!(e.contains("format") && e.contains("old"), "{e}");
+        let e = format!(
+            "{:#}",
+            read_info(&dir.path().join("none.safetensors")).unwrap_err()
+        );
+        assert!(e.contains("none.safetensors.json"), "{e}");
+    }
 }

@@ -17,6 +17,16 @@ fn json(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
+/// The `method` of every row of a `summary.json`, in order.
+fn row_methods(summary: &Value) -> Vec<&str> {
+    summary["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect()
+}
+
 fn log_lines(run: &Path) -> Vec<Value> {
     std::fs::read_to_string(run.join("log.jsonl"))
         .unwrap()
@@ -253,12 +263,7 @@ fn demo_runs_and_reruns_from_what_is_done() {
         "{text}"
     );
     let summary = json(&out.join("summary.json"));
-    let methods: Vec<&str> = summary["rows"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["method"].as_str().unwrap())
-        .collect();
+    let methods = row_methods(&summary);
     assert_eq!(
         methods,
         [
@@ -339,12 +344,7 @@ fn demo_runs_and_reruns_from_what_is_done() {
     with.extend(["--shipped", s(&ship)]);
     ok(&with);
     let summary = json(&out.join("summary.json"));
-    let methods: Vec<&str> = summary["rows"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["method"].as_str().unwrap())
-        .collect();
+    let methods = row_methods(&summary);
     assert_eq!(
         methods[4..],
         ["global-shipped", "rrt-shipped", "rrt-fused-shipped"]

@@ -157,12 +157,16 @@ pub fn train_rerank(
     // kept one (`model-fused.safetensors`), else from the run's model.
     if sd.val_queries > 0 && cfg.stage == Stage::Frozen {
         let alt = run.alt_best(FUSED)?;
+        let best_epoch = run.best()?.map(|b| b.epoch);
+        // The fused selection's own model only where it is another epoch
+        // than the run's model: the same epoch has the same weights, and
+        // its test rescoring is `rescored`.
         let fm = match &alt {
-            Some(_) => Some(RetrievalModel::load(
+            Some(b) if Some(b.epoch) != best_epoch => Some(RetrievalModel::load(
                 &run.alt_model_path(FUSED),
                 sd.train.maps.device(),
             )?),
-            None => None,
+            _ => None,
         };
         let fm_ref = fm.as_ref().unwrap_or(&m);
         let val = rescore(
@@ -183,7 +187,7 @@ pub fn train_rerank(
             .metrics(&test.labels, &KS, Score::Fused { w })?
             .to_json();
         f["w"] = json!(w);
-        f["selected_epoch"] = json!(alt.map_or(run.best()?.map(|b| b.epoch), |b| Some(b.epoch)));
+        f["selected_epoch"] = json!(alt.map_or(best_epoch, |b| Some(b.epoch)));
         v["fused"] = f;
     }
     v["method"] = json!(method_name(cfg));
