@@ -15,7 +15,9 @@
 //! - `rrt-fused` (beyond the paper): `rrt-frozen`'s training (same config
 //!   and seed, so the same trajectory) scoring `cos / τ + w · logit`, the
 //!   global similarity fused with the RRT's logit; its epoch and `w` are
-//!   chosen on the fused validation ranking.
+//!   chosen on the fused validation ranking;
+//! - `rrt-fused-epi`: the same for `rrt-epi`'s runs, λ chosen on the fused
+//!   validation ranking too.
 //!
 //! Validation instances are carved from the training split
 //! ([`crate::split`]); every trained row's model is its best validated

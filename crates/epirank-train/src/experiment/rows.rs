@@ -40,7 +40,8 @@ pub enum Method {
     /// fused with the global similarity (`cos / τ + w · logit`), the epoch
     /// and `w` chosen on the fused validation ranking.
     RrtFused,
-    /// `rrt-fused` trained with λ·L_EPI (λ on validation).
+    /// `rrt-epi`'s runs (the same trajectories), fused like `rrt-fused`:
+    /// epoch, λ and `w` chosen on the fused validation ranking.
     RrtFusedEpi,
 }
 
@@ -291,6 +292,75 @@ pub fn rrt_model(
     Ok((m, run))
 }
 
+/// The runs of the epipolar row `row` (`rrt-epi`, `rrt-maxepi`): one per
+/// value of the preset's λ sweep (`<row>/lambda-<λ>/run`), or the row's own
+/// run (`<row>/run`, its configured λ) where the preset has one value.
+fn epi_runs(
+    sd: &SettingData,
+    preset: &Preset,
+    row: Method,
+    seed: u64,
+    group: &Path,
+    globals: &Globals,
+) -> Result<Vec<(f64, RetrievalModel, RunDir)>> {
+    let cfg = row.rrt_config(preset).expect("an RRT row");
+    let own = group.join(row.name());
+    let init = RunDir::model_path_of(&group.join(Method::GlobalTrained.name()).join("run"));
+    let label = format!("{} {} seed {seed}", row.name(), sd.setting);
+    if preset.lambdas.len() <= 1 {
+        let (m, r) = rrt_model(
+            sd,
+            preset,
+            &cfg,
+            &init,
+            globals,
+            seed,
+            &own.join("run"),
+            &label,
+            None,
+        )?;
+        return Ok(vec![(cfg.lambda, m, r)]);
+    }
+    preset
+        .lambdas
+        .iter()
+        .map(|&lambda| {
+            let c = RerankConfig {
+                lambda,
+                ..cfg.clone()
+            };
+            let dir = own.join(format!("lambda-{lambda:e}")).join("run");
+            let l = format!("{label} λ {lambda:e}");
+            let (m, r) = rrt_model(sd, preset, &c, &init, globals, seed, &dir, &l, None)?;
+            Ok((lambda, m, r))
+        })
+        .collect()
+}
+
+/// The run of a λ sweep with the best validation score (the first of equal
+/// ones); records every value's score in `tried` (a sweep of more than one
+/// value only) and the sweep's summed training seconds in `sweep_s`.
+fn pick_lambda(
+    scored: Vec<(f64, Option<f64>, RetrievalModel, RunDir)>,
+    tried: &mut Vec<Value>,
+    sweep_s: &mut f64,
+) -> (RetrievalModel, RunDir, f64) {
+    let sweep = scored.len() > 1;
+    *sweep_s = scored.iter().map(|s| logged_seconds(&s.3)).sum();
+    let mut best: Option<(RetrievalModel, RunDir, f64, f64)> = None;
+    for (lambda, val, m, r) in scored {
+        if sweep {
+            tried.push(json!({"lambda": lambda, "val_score": val}));
+        }
+        let score = val.unwrap_or(f64::NEG_INFINITY);
+        if best.as_ref().is_none_or(|b| score > b.3) {
+            best = Some((m, r, lambda, score));
+        }
+    }
+    let (m, r, lambda, _) = best.expect("at least one value of λ");
+    (m, r, lambda)
+}
+
 /// Runs (or reads back) one row of one seed; writes `<dir>/metrics.json`.
 pub fn run_row(
     sd: &SettingData,
@@ -354,6 +424,10 @@ fn rrt_row(
     group: &Path,
 ) -> Result<Value> {
     let cfg = method.rrt_config(preset).expect("an RRT row");
+    let fused = matches!(method, Method::RrtFused | Method::RrtFusedEpi);
+    if fused && sd.val_queries == 0 {
+        bail!("{} chooses its epoch and weight on the validation split, and this training split has too few instances to carve one (at least {MIN_INSTANCES_FOR_VAL} are needed)", method.name());
+    }
     let gpath = group.join(Method::GlobalTrained.name()).join("run");
     let (gm, _) = global_model(sd, preset, &preset.global, seed, &gpath, None)?;
     let globals = Globals::of(&gm, sd);
@@ -369,6 +443,8 @@ fn rrt_row(
     let label = format!("{} {} seed {seed}", method.name(), sd.setting);
     let own = group.join(method.name());
     let mut lambda_val = Vec::new();
+    // Training seconds of every run of a λ sweep (the row's cost).
+    let mut sweep_s = f64::NAN;
     let (m, run, lambda) = match method {
         Method::RrtFinetune => {
             let (_, frun) = frozen()?;
@@ -401,28 +477,40 @@ fn rrt_row(
             }
             (RetrievalModel::load(&p, sd.device())?, frun, None)
         }
-        Method::RrtEpi | Method::RrtMaxepi | Method::RrtFusedEpi if preset.lambdas.len() > 1 => {
+        Method::RrtEpi | Method::RrtMaxepi => {
             // λ chosen on validation: one run per value, the best validated kept.
-            let init = RunDir::model_path_of(&gpath);
-            let mut best: Option<(RetrievalModel, RunDir, f64, f64)> = None;
-            for &lambda in &preset.lambdas {
-                let c = RerankConfig {
-                    lambda,
-                    ..cfg.clone()
-                };
-                let dir = own.join(format!("lambda-{lambda:e}")).join("run");
-                let l = format!("{label} λ {lambda:e}");
-                let (m, r) = rrt_model(sd, preset, &c, &init, &globals, seed, &dir, &l, None)?;
+            let runs = epi_runs(sd, preset, method, seed, group, &globals)?;
+            let mut scored = Vec::new();
+            for (lambda, m, r) in runs {
                 // Without a validation split every value scores alike and
                 // the first is kept.
-                let val_score = r.best()?.map(|b| b.score);
-                lambda_val.push(json!({"lambda": lambda, "val_score": val_score}));
-                let score = val_score.unwrap_or(f64::NEG_INFINITY);
-                if best.as_ref().is_none_or(|b| score > b.3) {
-                    best = Some((m, r, lambda, score));
-                }
+                let val = r.best()?.map(|b| b.score);
+                scored.push((lambda, val, m, r));
             }
-            let (m, r, lambda, _) = best.expect("at least two values of λ");
+            let (m, r, lambda) = pick_lambda(scored, &mut lambda_val, &mut sweep_s);
+            (m, r, Some(lambda))
+        }
+        Method::RrtFusedEpi => {
+            // rrt-epi's runs (the same trajectories): each keeps the best
+            // fused epoch beside the best pure one; λ is chosen on the fused
+            // validation score.
+            let runs = epi_runs(sd, preset, Method::RrtEpi, seed, group, &globals)?;
+            let mut scored = Vec::new();
+            for (lambda, _, r) in runs {
+                let p = r.alt_model_path(FUSED);
+                if !p.is_file() {
+                    bail!(
+                        "{}: no fused selection in this rrt-epi run (made by an older epirank); delete {} to retrain it",
+                        p.display(),
+                        r.dir.display()
+                    );
+                }
+                let val = r.alt_best(FUSED)?.map(|b| b.score);
+                scored.push((lambda, val, RetrievalModel::load(&p, sd.device())?, r));
+            }
+            let (m, r, lambda) = pick_lambda(scored, &mut lambda_val, &mut sweep_s);
+            // Its training is counted in rrt-epi's row.
+            sweep_s = 0.0;
             (m, r, Some(lambda))
         }
         _ => {
@@ -446,10 +534,7 @@ fn rrt_row(
     let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
     let test = finetuned.as_ref().unwrap_or(&sd.test);
     let rescored = rescore(&m, test, &globals.test, preset.k, None, cfg.epe, seed)?;
-    let (score, fusion_w) = if matches!(method, Method::RrtFused | Method::RrtFusedEpi) {
-        if sd.val_queries == 0 {
-            bail!("rrt-fused chooses its weight on the validation split, and this training split has too few instances to carve one (at least {MIN_INSTANCES_FOR_VAL} are needed)");
-        }
+    let (score, fusion_w) = if fused {
         let v = rescore(
             &m,
             &sd.val,
@@ -466,11 +551,17 @@ fn rrt_row(
     };
     let rm = rescored.metrics(&test.labels, &KS, score)?;
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
-    // rrt-fused shares rrt-frozen's training: its time is counted there.
-    let (train_s, selected) = if method == Method::RrtFused {
-        (0.0, run.alt_best(FUSED)?)
+    // rrt-fused shares rrt-frozen's training and rrt-fused-epi rrt-epi's:
+    // their time is counted there.
+    let selected = if matches!(method, Method::RrtFused | Method::RrtFusedEpi) {
+        run.alt_best(FUSED)?
     } else {
-        (logged_seconds(&run), run.best()?)
+        run.best()?
+    };
+    let train_s = match method {
+        Method::RrtFused => 0.0,
+        _ if !sweep_s.is_nan() => sweep_s,
+        _ => logged_seconds(&run),
     };
     let wall = train_s + t1.elapsed().as_secs_f64();
     let mut r = row_json(method, sd.setting, seed, &rm, agree, wall);
