@@ -5,9 +5,10 @@
 //! Protocol (paper Sec. 5.1): every image of the evaluated split queries the
 //! rest of that split, itself excluded; positives share its instance.
 //! A ranking file is JSONL, one line per query:
-//! `{"query": "<manifest path>", "ranked": ["<manifest path>", …]}`; the
-//! query may appear in its own list (ignored), and gallery items missing
-//! from a partial list rank after all listed ones, in manifest order.
+//! `{"query": "<manifest path>", "ranked": ["<manifest path>", …]}` (or the
+//! result objects `{"path": …, …}` of `epirank search`); the query may
+//! appear in its own list (ignored), and gallery items missing from a
+//! partial list rank after all listed ones, in manifest order.
 //! `metrics.json` holds `{"R@1", "R@10", "R@50", "mAP"}` in percent, plus
 //! counts and per-category rows. These formats are a stable interface.
 
@@ -173,9 +174,13 @@ fn read_rankings(path: &Path, m: &Manifest, idx: &[usize]) -> Result<Vec<Vec<u32
         let mut list = Vec::with_capacity(ranked.len());
         let mut seen = std::collections::BTreeSet::new();
         for r in ranked {
-            let p = r
-                .as_str()
-                .with_context(|| format!("{}: \"ranked\" must hold strings", at()))?;
+            // A path, or a result object of `epirank search` ({"path": …, …}).
+            let p = r.as_str().or_else(|| r["path"].as_str()).with_context(|| {
+                format!(
+                    "{}: \"ranked\" must hold paths or {{\"path\": …}} objects",
+                    at()
+                )
+            })?;
             let &g = pos.get(p).with_context(|| {
                 format!("{}: ranked item {p:?} is not in the evaluated split", at())
             })?;

@@ -7,8 +7,9 @@
 //! the shipped EfficientNet-Lite0 (the backbone map is the local tokens,
 //! its average-pooled, L2-normalised map the global descriptor);
 //! `resnet50:WEIGHTS` is the same with the paper's ResNet-50 from a
-//! user-supplied torchvision checkpoint; a checkpoint path uses a trained
-//! model's heads (`remap`, `remap_local`).
+//! user-supplied torchvision checkpoint; a checkpoint path (or a shipped
+//! reranker, [`crate::shipped`]) uses a trained model's heads (`remap`,
+//! `remap_local`).
 //!
 //! Finished chunks are kept in `<out>.partial/` and a re-run with the same
 //! manifest and model continues after the last one. A store made from
@@ -98,7 +99,8 @@ pub fn lite0_weights() -> Result<PathBuf> {
     Ok(p)
 }
 
-fn sha256_file(p: &Path) -> Result<String> {
+/// SHA-256 (hex) of a file's bytes: how stores and indexes name a model.
+pub fn sha256_file(p: &Path) -> Result<String> {
     let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
     Ok(Sha256::digest(&bytes)
         .iter()
@@ -152,7 +154,11 @@ impl Extractor {
             })
         } else {
             let p = PathBuf::from(spec);
-            let mut model = RetrievalModel::load(&p, device)?;
+            let mut model = if crate::shipped::is_shipped(&p) {
+                crate::shipped::load_reranker(&p, device)?.0
+            } else {
+                RetrievalModel::load(&p, device)?
+            };
             if model.config.image_size != size {
                 model.config.image_size = size; // heads are size-agnostic; s follows the input
             }

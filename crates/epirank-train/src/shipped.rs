@@ -131,6 +131,15 @@ pub fn read_info(path: &Path) -> Result<ShippedInfo> {
     Ok(info)
 }
 
+/// Whether `path` is a shipped reranker (its sidecar names the format)
+/// rather than a full checkpoint.
+pub fn is_shipped(path: &Path) -> bool {
+    std::fs::read_to_string(epirank_model::model::sidecar_path(path))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .is_some_and(|v| v["format"] == FORMAT)
+}
+
 /// Loads a shipped reranker onto the pretrained Lite0 backbone.
 pub fn load_reranker(path: &Path, device: Device) -> Result<(RetrievalModel, ShippedInfo)> {
     let info = read_info(path)?;

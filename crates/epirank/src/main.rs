@@ -35,6 +35,10 @@ enum Command {
     Experiment(cmd::experiment::ExperimentArgs),
     /// Extract global (and local) descriptors of a manifest's images into a store.
     Extract(cmd::extract::ExtractArgs),
+    /// Index a collection (an image folder or a manifest) for search: global descriptors and local tokens.
+    Index(cmd::index::IndexArgs),
+    /// Search an index: global top-K, reranked by the RRT; results as JSONL.
+    Search(cmd::search::SearchArgs),
     /// Model inspection: run the RRT on given tokens (parity checks).
     Model(cmd::model::ModelArgs),
     /// Benchmarks of the hot paths (compare with the PyTorch references in benches/).
@@ -54,6 +58,8 @@ fn main() {
         Command::Train(args) => cmd::train::run(args),
         Command::Extract(args) => cmd::extract::run(args),
         Command::Model(args) => cmd::model::run(args),
+        Command::Index(args) => cmd::index::run(args),
+        Command::Search(args) => cmd::search::run(args),
         Command::Synth(args) => cmd::synth::run(args),
         Command::Bench(args) => cmd::bench::run(args),
     };

@@ -7,6 +7,8 @@ pub mod eval;
 pub mod experiment;
 pub mod extract;
 pub mod geometry;
+pub mod index;
 pub mod model;
+pub mod search;
 pub mod synth;
 pub mod train;

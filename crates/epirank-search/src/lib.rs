@@ -1,0 +1,14 @@
+//! Using epirank on a collection (issue #12): index folders of global
+//! descriptors and the local tokens reranking needs ([`index`]), and exact
+//! search with the RRT rescoring each query's global top-K ([`search`]).
+//!
+//! ```text
+//! epirank index --images DIR --model models/rrt-fused-synth1000.safetensors --out INDEX
+//! epirank search --index INDEX --query photo.jpg --rerank models/rrt-fused-synth1000.safetensors --out results.jsonl
+//! ```
+
+pub mod index;
+pub mod search;
+
+pub use index::{build_index, Index, IndexConfig, IndexInfo, IndexReport, Source};
+pub use search::{embed_queries, search, Hit, Query, Reranker, SearchOptions};

@@ -1,0 +1,291 @@
+//! Exact search over an index, with the RRT rescoring each query's global
+//! top-K (paper Sec. 5.1).
+//!
+//! Global similarities are the cosine of the L2-normalised descriptors,
+//! computed with exactly the arithmetic of `epirank eval --store`
+//! (`epirank_retrieval::kernel`), and ranked by the crate-wide tie rule
+//! (equal score → lower index first), so a search of an index's own images
+//! reproduces `eval`'s rankings. A query that is itself in the index never
+//! ranks itself. With a reranker, the first `rerank_k` candidates are
+//! ordered by the RRT's score — its match logit, or the fused
+//! `cos / τ + w · logit` — equal scores keeping their global order, and the
+//! rest of the list follows in global order.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use epirank_data::pipeline::{LoadJob, Loader, OnError};
+use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
+use epirank_model::model::RetrievalModel;
+use epirank_retrieval::kernel::similarity_matrix;
+use epirank_train::evaluate::Score;
+use epirank_train::extract::Extractor;
+use indicatif::{ProgressBar, ProgressStyle};
+use tch::{Device, Tensor};
+
+use crate::index::{batch_tensor, Index};
+
+/// One query: its descriptors, and where it sits in the index if it is
+/// one of the index's images.
+pub struct Query {
+    /// How results name it (the path given, or its manifest path).
+    pub name: String,
+    /// `[dim]`, L2-normalised.
+    pub global: Vec<f32>,
+    /// `[s², 128]` local tokens, where the model has a local head.
+    pub local: Option<Tensor>,
+    /// Its position in the index (excluded from its own results).
+    pub in_index: Option<usize>,
+}
+
+impl Query {
+    /// The query of the index's own image `i`: its stored descriptors.
+    pub fn from_index(index: &Index, i: usize, name: String) -> Self {
+        let d = index.info.dim;
+        Self {
+            name,
+            global: index.global[i * d..(i + 1) * d].to_vec(),
+            local: index.local.as_ref().map(|l| l.get(i as i64)),
+            in_index: Some(i),
+        }
+    }
+}
+
+/// Embeds the images `files` (named `names` in results) with the index's
+/// model `ex`; an image the index holds keeps its position (so that it
+/// does not rank itself) but is embedded afresh. An unreadable file is an
+/// error naming it.
+pub fn embed_queries(
+    index: &Index,
+    ex: &Extractor,
+    files: &[PathBuf],
+    names: Vec<String>,
+    device: Device,
+) -> Result<Vec<Query>> {
+    let size = index.info.image_size;
+    let jobs: Vec<LoadJob> = files
+        .iter()
+        .map(|f| LoadJob {
+            image: f.clone(),
+            mask: None,
+            has_camera: false,
+            augment_seed: None,
+        })
+        .collect();
+    let mut out = Vec::with_capacity(files.len());
+    let mut names = names.into_iter();
+    for batch in Loader::start(jobs, size, ex.normalization(), 32, 2, OnError::Fail) {
+        let batch = batch.context("reading a query image")?;
+        let x = batch_tensor(&batch.samples, size, device);
+        let (g, l) = ex.embed(&x);
+        let g = g.to_device(Device::Cpu);
+        let l = l.to_device(Device::Cpu);
+        for (b, &i) in batch.indices.iter().enumerate() {
+            let global = Vec::<f32>::try_from(g.get(b as i64))?;
+            if global.len() != index.info.dim {
+                bail!(
+                    "the model gives {}-d descriptors, the index holds {}-d ones",
+                    global.len(),
+                    index.info.dim
+                );
+            }
+            out.push(Query {
+                name: names.next().expect("one name per file"),
+                global,
+                local: index.info.local.then(|| l.get(b as i64)),
+                in_index: index.position_of_file(&files[i]),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// How the reranked top is scored.
+pub struct Reranker<'a> {
+    /// A model with the index's local head (the one the index was made with).
+    pub model: &'a RetrievalModel,
+    pub score: Score,
+}
+
+/// How many results, how many of them reranked.
+#[derive(Debug, Clone, Copy)]
+pub struct SearchOptions {
+    /// Results per query.
+    pub k: usize,
+    /// Candidates (of the global top) the reranker rescores.
+    pub rerank_k: usize,
+}
+
+/// One result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hit {
+    /// Position in the index.
+    pub index: usize,
+    /// Cosine similarity of the global descriptors.
+    pub global: f32,
+    /// The reranker's score, for the candidates it rescored.
+    pub rerank: Option<f32>,
+}
+
+/// The top `n` of `scores` by (score desc, index asc), `exclude` left out.
+fn top_n(scores: &[f32], n: usize, exclude: Option<usize>) -> Result<Vec<u32>> {
+    if let Some(i) = scores.iter().position(|s| !s.is_finite()) {
+        bail!("global similarity {i} is not finite: the index or the query is damaged");
+    }
+    let mut ix: Vec<u32> = (0..scores.len() as u32)
+        .filter(|&j| Some(j as usize) != exclude)
+        .collect();
+    let by = |a: &u32, b: &u32| {
+        scores[*b as usize]
+            .total_cmp(&scores[*a as usize])
+            .then(a.cmp(b))
+    };
+    if n < ix.len() {
+        ix.select_nth_unstable_by(n, by);
+        ix.truncate(n);
+    }
+    ix.sort_by(by);
+    Ok(ix)
+}
+
+/// Queries scored per similarity block.
+const BLOCK: usize = 64;
+
+/// Searches `index` for every query (module docs).
+pub fn search(
+    index: &Index,
+    queries: &[Query],
+    reranker: Option<&Reranker>,
+    opt: &SearchOptions,
+) -> Result<Vec<Vec<Hit>>> {
+    if index.is_empty() {
+        bail!(
+            "{} is empty: add images with `epirank index`",
+            index.dir.display()
+        );
+    }
+    if opt.k == 0 {
+        bail!("--k must be at least 1");
+    }
+    let local = match (reranker, &index.local) {
+        (Some(_), None) => bail!(
+            "{} was made with {}, which has no local head: index with a trained model to rerank",
+            index.dir.display(),
+            index.info.model
+        ),
+        (Some(_), Some(l)) => Some(l),
+        (None, _) => None,
+    };
+    let dim = index.info.dim;
+    let s = index.info.grid as i64;
+    let n = index.len();
+    let depth = if reranker.is_some() {
+        opt.k.max(opt.rerank_k)
+    } else {
+        opt.k
+    };
+    let bar = ProgressBar::new(queries.len() as u64).with_style(
+        ProgressStyle::with_template("search [{bar:30}] {pos}/{len} queries {per_sec} eta {eta}")
+            .expect("valid template"),
+    );
+    let mut out = Vec::with_capacity(queries.len());
+    for block in queries.chunks(BLOCK) {
+        let mut q = Vec::with_capacity(block.len() * dim);
+        for query in block {
+            if query.global.len() != dim {
+                bail!(
+                    "query {}: a {}-d descriptor for a {dim}-d index",
+                    query.name,
+                    query.global.len()
+                );
+            }
+            q.extend_from_slice(&query.global);
+        }
+        let sims = similarity_matrix(&q, &index.global, dim)?;
+        for (b, query) in block.iter().enumerate() {
+            let row = &sims[b * n..(b + 1) * n];
+            let top = top_n(row, depth, query.in_index)?;
+            let mut hits: Vec<Hit> = top
+                .iter()
+                .map(|&j| Hit {
+                    index: j as usize,
+                    global: row[j as usize],
+                    rerank: None,
+                })
+                .collect();
+            if let (Some(rr), Some(local)) = (reranker, local) {
+                let m = opt.rerank_k.min(hits.len());
+                let ql = query.local.as_ref().with_context(|| {
+                    format!("query {}: no local tokens to rerank with", query.name)
+                })?;
+                let scores = rerank_scores(rr, ql, local, &top[..m], s)?;
+                for (h, logit) in hits[..m].iter_mut().zip(scores) {
+                    let v = match rr.score {
+                        Score::Logit => logit as f64,
+                        Score::Fused { w } => {
+                            h.global as f64 / CONTRASTIVE_TEMPERATURE + w * logit as f64
+                        }
+                    };
+                    h.rerank = Some(v as f32);
+                }
+                // Stable: equal scores keep their global order.
+                hits[..m].sort_by(|a, b| {
+                    b.rerank
+                        .unwrap_or(f32::NEG_INFINITY)
+                        .total_cmp(&a.rerank.unwrap_or(f32::NEG_INFINITY))
+                });
+            }
+            hits.truncate(opt.k);
+            out.push(hits);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    Ok(out)
+}
+
+/// The RRT's match logits of the query tokens `ql` `[s², d]` against the
+/// index's candidates `cand`.
+fn rerank_scores(
+    rr: &Reranker,
+    ql: &Tensor,
+    local: &Tensor,
+    cand: &[u32],
+    s: i64,
+) -> Result<Vec<f32>> {
+    if cand.is_empty() {
+        return Ok(Vec::new());
+    }
+    let device = rr.model.vs.device();
+    let ix: Vec<i64> = cand.iter().map(|&j| j as i64).collect();
+    let k = ix.len() as i64;
+    // [m, s², d] → [m, d, s, s], the layout of the local head's map.
+    let grid = |t: Tensor| -> Tensor {
+        let d = t.size()[2];
+        t.view([-1, s, s, d]).permute([0, 3, 1, 2]).contiguous()
+    };
+    let c = grid(local.index_select(0, &Tensor::from_slice(&ix))).to_device(device);
+    let q = grid(ql.unsqueeze(0))
+        .to_device(device)
+        .expand([k, -1, -1, -1], false);
+    let logits = tch::no_grad(|| rr.model.matcher.forward(&q, &c, None, None).logits);
+    let v = Vec::<f32>::try_from(&logits.to_device(Device::Cpu))?;
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        bail!("the RRT's logit for candidate {} is not finite", cand[i]);
+    }
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_n_breaks_ties_by_index_and_excludes() {
+        let s = [0.5, 0.9, 0.5, 0.1, 0.9];
+        assert_eq!(top_n(&s, 3, None).unwrap(), [1, 4, 0]);
+        assert_eq!(top_n(&s, 3, Some(1)).unwrap(), [4, 0, 2]);
+        assert_eq!(top_n(&s, 10, Some(4)).unwrap(), [1, 0, 2, 3]);
+        assert!(top_n(&[0.0, f32::NAN], 1, None).is_err());
+    }
+}

@@ -1,0 +1,231 @@
+//! `epirank search`: exact global top-K over an index, optionally reranked
+//! by the RRT, through `epirank_search::search`.
+//!
+//! Results are JSONL, one line per query:
+//! `{"query": path, "ranked": [{"path": …, "global": cos, "rerank": score | null}, …]}`,
+//! paths as in the index's manifest (`epirank eval --ranking` reads it).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use epirank_data::manifest::Manifest;
+use epirank_search::{embed_queries, search, Index, Query, Reranker, SearchOptions};
+use epirank_train::evaluate::Score;
+use epirank_train::extract::{sha256_file, Extractor};
+use epirank_train::output::emit;
+use serde_json::json;
+
+use crate::device::DeviceOpts;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ScoreArg {
+    /// The RRT's match logit (the paper's reranking).
+    Logit,
+    /// `cos / τ + w · logit`: the global similarity fused with the logit.
+    Fused,
+}
+
+#[derive(Args)]
+pub struct SearchArgs {
+    /// Index folder from `epirank index`.
+    #[arg(long)]
+    index: PathBuf,
+    /// Query images.
+    #[arg(long, num_args = 1.., conflicts_with = "queries", required_unless_present = "queries")]
+    query: Vec<PathBuf>,
+    /// A manifest whose images are the queries (those in the index use its stored descriptors).
+    #[arg(long)]
+    queries: Option<PathBuf>,
+    /// Only the queries of this split of --queries.
+    #[arg(long, requires = "queries")]
+    split: Option<String>,
+    /// Results per query.
+    #[arg(long, default_value_t = 100)]
+    k: usize,
+    /// Rerank the global top N (default: --k).
+    #[arg(long)]
+    rerank_k: Option<usize>,
+    /// Rerank with this model: the one the index was made with (a checkpoint or shipped reranker).
+    #[arg(long)]
+    rerank: Option<PathBuf>,
+    /// Reranking score (default: fused for a shipped reranker, at its validated w; else logit).
+    #[arg(long, value_enum, requires = "rerank")]
+    score: Option<ScoreArg>,
+    /// w of the fused score (implies --score fused).
+    #[arg(long, requires = "rerank")]
+    fusion_w: Option<f64>,
+    /// Results file (JSONL).
+    #[arg(long)]
+    out: PathBuf,
+    /// Overwrite an existing results file.
+    #[arg(long)]
+    force: bool,
+    #[command(flatten)]
+    device: DeviceOpts,
+}
+
+pub fn run(a: SearchArgs) -> Result<()> {
+    if a.out.exists() && !a.force {
+        bail!(
+            "{} exists: pass --force to overwrite it, or choose another --out",
+            a.out.display()
+        );
+    }
+    let device = a.device.resolve()?;
+    let index = Index::open(&a.index)?;
+    // The reranker must be the index's model: the index's local tokens
+    // come from its local head.
+    let reranker = match &a.rerank {
+        Some(_) if !index.info.local => bail!(
+            "{} was made with {}, which has no local head: index with a trained model (a checkpoint or a shipped reranker) to rerank",
+            a.index.display(),
+            index.info.model
+        ),
+        Some(p) => {
+            let h = sha256_file(p)?;
+            if h != index.info.model_hash {
+                bail!(
+                    "{} was made with the model {}, and --rerank {} is another model: rerank with {}, or index with --model {}",
+                    a.index.display(),
+                    index.info.model,
+                    p.display(),
+                    index.info.model,
+                    p.display()
+                );
+            }
+            let ex = Extractor::new(&p.to_string_lossy(), index.info.image_size, device)?;
+            let shipped_w = epirank_train::shipped::is_shipped(p)
+                .then(|| epirank_train::shipped::read_info(p).map(|i| i.fusion_w))
+                .transpose()?;
+            let score = match (a.score, a.fusion_w, shipped_w) {
+                (Some(ScoreArg::Logit), Some(_), _) => {
+                    bail!("--fusion-w is the weight of --score fused")
+                }
+                (Some(ScoreArg::Logit), None, _) => Score::Logit,
+                (_, Some(w), _) => Score::Fused { w },
+                (Some(ScoreArg::Fused), None, Some(w)) | (None, None, Some(w)) => {
+                    Score::Fused { w }
+                }
+                (Some(ScoreArg::Fused), None, None) => {
+                    bail!("--score fused needs --fusion-w (only a shipped reranker carries its validated weight)")
+                }
+                (None, None, None) => Score::Logit,
+            };
+            Some((ex, score))
+        }
+        None => None,
+    };
+    // (name, file, stored position) of every query.
+    let items: Vec<(String, PathBuf)> = match &a.queries {
+        Some(m) => {
+            let m = Manifest::read(m, None)?;
+            (0..m.len())
+                .filter(|&i| a.split.as_ref().is_none_or(|s| &m.records[i].split == s))
+                .map(|i| (m.records[i].path.clone(), m.image_path(i)))
+                .collect()
+        }
+        None => a
+            .query
+            .iter()
+            .map(|p| (p.to_string_lossy().into_owned(), p.clone()))
+            .collect(),
+    };
+    if items.is_empty() {
+        bail!("no queries (is --split right?)");
+    }
+    let t0 = Instant::now();
+    let stored: Vec<Option<usize>> = items
+        .iter()
+        .map(|(_, f)| a.queries.as_ref().and_then(|_| index.position_of_file(f)))
+        .collect();
+    let (fresh_files, fresh_names): (Vec<PathBuf>, Vec<String>) = items
+        .iter()
+        .zip(&stored)
+        .filter(|(_, s)| s.is_none())
+        .map(|((n, f), _)| (f.clone(), n.clone()))
+        .unzip();
+    let mut embedded = if fresh_files.is_empty() {
+        Vec::new()
+    } else {
+        let own;
+        let ex = match &reranker {
+            Some((ex, _)) => ex,
+            None => {
+                own = Extractor::new(&index.info.model, index.info.image_size, device)
+                    .with_context(|| {
+                        format!(
+                            "loading {}, the model {} was made with, to embed the queries",
+                            index.info.model,
+                            a.index.display()
+                        )
+                    })?;
+                if own.model_hash != index.info.model_hash {
+                    bail!(
+                        "{} is not the model {} was made with any more (its hash changed): re-index",
+                        index.info.model,
+                        a.index.display()
+                    );
+                }
+                &own
+            }
+        };
+        embed_queries(&index, ex, &fresh_files, fresh_names, device)?
+    }
+    .into_iter();
+    let queries: Vec<Query> = items
+        .into_iter()
+        .zip(stored)
+        .map(|((name, _), s)| match s {
+            Some(i) => Query::from_index(&index, i, name),
+            None => embedded.next().expect("one embedding per fresh query"),
+        })
+        .collect();
+    let rr = reranker.as_ref().map(|(ex, score)| Reranker {
+        model: &ex.model,
+        score: *score,
+    });
+    let opt = SearchOptions {
+        k: a.k,
+        rerank_k: a.rerank_k.unwrap_or(a.k),
+    };
+    let results = search(&index, &queries, rr.as_ref(), &opt)?;
+    let mut text = String::new();
+    for (q, hits) in queries.iter().zip(&results) {
+        let ranked: Vec<_> = hits
+            .iter()
+            .map(|h| {
+                json!({"path": index.records[h.index].path, "global": h.global, "rerank": h.rerank})
+            })
+            .collect();
+        text += &serde_json::to_string(&json!({"query": q.name, "ranked": ranked}))?;
+        text.push('\n');
+    }
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    epirank_train::output::write_atomic(&a.out, text.as_bytes())?;
+    let secs = t0.elapsed().as_secs_f64();
+    let how = match &rr {
+        Some(r) => format!(
+            ", the top {} reranked by {} ({})",
+            opt.rerank_k,
+            index.info.model,
+            match r.score {
+                Score::Logit => "logit".to_string(),
+                Score::Fused { w } => format!("fused, w {w}"),
+            }
+        ),
+        None => String::new(),
+    };
+    emit(&format!(
+        "searched {} queries against {} images{how} in {:.2} s ({:.1} ms per query) → {}\n",
+        queries.len(),
+        index.len(),
+        secs,
+        1e3 * secs / queries.len() as f64,
+        a.out.display()
+    ));
+    Ok(())
+}

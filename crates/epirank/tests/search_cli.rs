@@ -1,0 +1,430 @@
+//! `epirank index` and `epirank search` end to end: a search of an index's
+//! own images reproduces `eval` and `train rerank` exactly (global and
+//! reranked), an image folder is indexed with its non-images and broken
+//! images skipped and counted, appending adds only new images, and an
+//! index, reranker or query that does not fit is refused, saying why.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{fails, ok, s, tiny_retrieve};
+use serde_json::Value;
+
+/// Both tests run libtorch on both cores; one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn lines(p: &Path) -> Vec<Value> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// `eval --ranking` of a results file: (R@1, mAP).
+fn eval_ranking(manifest: &Path, results: &Path, out: &Path) -> (f64, f64) {
+    ok(&[
+        "eval",
+        "--manifest",
+        s(manifest),
+        "--ranking",
+        s(results),
+        "--out",
+        s(out),
+    ]);
+    let m = json(&out.join("metrics.json"));
+    (m["R@1"].as_f64().unwrap(), m["mAP"].as_f64().unwrap())
+}
+
+#[test]
+fn search_of_an_index_reproduces_eval_and_rerank() {
+    let _g = SERIAL.lock();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (data, _) = tiny_retrieve(d, 2, 4, 10, 64);
+    let cache = d.join("cache");
+    let (g, r) = (d.join("g"), d.join("r"));
+    let common = |out: &Path| {
+        vec![
+            "--data".to_string(),
+            s(&data).into(),
+            "--out".into(),
+            s(out).into(),
+            "--cache-dir".into(),
+            s(&cache).into(),
+        ]
+    };
+    let call = |v: Vec<String>| ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut v = vec!["train".to_string(), "global".into()];
+    v.extend(common(&g));
+    v.extend(["--epochs".into(), "2".into()]);
+    call(v);
+    let mut v = vec!["train".to_string(), "rerank".into()];
+    v.extend(common(&r));
+    v.extend(["--global", s(&g), "--epochs", "1", "--k", "5"].map(String::from));
+    call(v);
+    let model = r.join("model.safetensors");
+    let test = data.join("test.jsonl");
+    let n = std::fs::read_to_string(&test).unwrap().lines().count();
+
+    let ix = d.join("ix");
+    let out = ok(&[
+        "index",
+        "--manifest",
+        s(&test),
+        "--model",
+        s(&model),
+        "--out",
+        s(&ix),
+        "--chunk",
+        "7",
+    ]);
+    assert!(out.contains(&format!("indexed {n} new images")), "{out}");
+    let info = json(&ix.join("index.json"));
+    assert_eq!(info["local"], true);
+    assert_eq!(info["segments"].as_array().unwrap().len(), n.div_ceil(7));
+    // Again: nothing new.
+    let out = ok(&[
+        "index",
+        "--manifest",
+        s(&test),
+        "--model",
+        s(&model),
+        "--out",
+        s(&ix),
+    ]);
+    assert!(
+        out.contains("0 new images") && out.contains(&format!("({n} already there)")),
+        "{out}"
+    );
+
+    // The global ranking of every query over the whole index is eval's of
+    // the same model, and train rerank's.
+    let metrics = json(&r.join("metrics.json"));
+    let all = (n - 1).to_string();
+    let res = d.join("global.jsonl");
+    ok(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--queries",
+        s(&test),
+        "--k",
+        &all,
+        "--out",
+        s(&res),
+    ]);
+    let results = lines(&res);
+    assert_eq!(results.len(), n);
+    for q in &results {
+        let ranked = q["ranked"].as_array().unwrap();
+        assert_eq!(ranked.len(), n - 1);
+        assert!(ranked.iter().all(|h| h["path"] != q["query"]), "{q}");
+        assert!(ranked.iter().all(|h| h["rerank"].is_null()));
+        let g: Vec<f64> = ranked
+            .iter()
+            .map(|h| h["global"].as_f64().unwrap())
+            .collect();
+        assert!(g.windows(2).all(|w| w[0] >= w[1]));
+    }
+    let (r1, map) = eval_ranking(&test, &res, &d.join("e-global"));
+    assert_eq!(r1, metrics["global"]["R@1"].as_f64().unwrap());
+    assert_eq!(map, metrics["global"]["mAP"].as_f64().unwrap());
+    // Reranking the top 5 by the RRT's logit: train rerank's test metrics.
+    let res = d.join("rerank.jsonl");
+    let args = [
+        "search",
+        "--index",
+        s(&ix),
+        "--queries",
+        s(&test),
+        "--k",
+        &all,
+        "--rerank-k",
+        "5",
+        "--rerank",
+        s(&model),
+        "--score",
+        "logit",
+        "--out",
+        s(&res),
+    ];
+    ok(&args);
+    let (r1, map) = eval_ranking(&test, &res, &d.join("e-rerank"));
+    assert_eq!(r1, metrics["R@1"].as_f64().unwrap());
+    assert_eq!(map, metrics["mAP"].as_f64().unwrap());
+    let first = &lines(&res)[0]["ranked"];
+    assert!(
+        first[4]["rerank"].is_number() && first[5]["rerank"].is_null(),
+        "{first}"
+    );
+    // An existing results file is kept unless --force.
+    assert!(fails(&args).contains("--force"));
+
+    // A reranker other than the index's model is refused, naming both.
+    let other = g.join("model.safetensors");
+    let err = fails(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--queries",
+        s(&test),
+        "--rerank",
+        s(&other),
+        "--out",
+        s(&d.join("x.jsonl")),
+    ]);
+    assert!(
+        err.contains("another model") && err.contains("r/model.safetensors"),
+        "{err}"
+    );
+    // So is adding images embedded by another model.
+    let err = fails(&[
+        "index",
+        "--manifest",
+        s(&test),
+        "--model",
+        s(&other),
+        "--out",
+        s(&ix),
+    ]);
+    assert!(err.contains("was made with the model"), "{err}");
+    // A query image from outside the index is embedded with the index's
+    // model; one inside never ranks itself.
+    let m = epirank_data::manifest::Manifest::read(&test, None).unwrap();
+    let q = m.image_path(3);
+    let res = d.join("one.jsonl");
+    ok(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--query",
+        s(&q),
+        "--k",
+        "3",
+        "--out",
+        s(&res),
+    ]);
+    let one = &lines(&res)[0];
+    assert_eq!(one["query"], s(&q));
+    let ranked = one["ranked"].as_array().unwrap();
+    assert_eq!(ranked.len(), 3);
+    assert!(ranked
+        .iter()
+        .all(|h| h["path"] != m.records[3].path.as_str()));
+    // It is the same list as the stored query's.
+    let stored = results
+        .iter()
+        .find(|r| r["query"] == m.records[3].path.as_str())
+        .unwrap();
+    for (a, b) in ranked.iter().zip(stored["ranked"].as_array().unwrap()) {
+        assert_eq!(a["path"], b["path"]);
+    }
+    let err = fails(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--query",
+        s(&d.join("nope.png")),
+        "--out",
+        s(&d.join("y.jsonl")),
+    ]);
+    assert!(err.contains("nope.png"), "{err}");
+    assert!(!d.join("y.jsonl").exists());
+}
+
+/// A few of a synthetic benchmark's frames copied into `<dir>/<instance>/`.
+fn image_folder(src: &Path, dir: &Path, per: usize) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    // The first category's first two sequences.
+    let mut cats: Vec<_> = std::fs::read_dir(src)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir())
+        .collect();
+    cats.sort();
+    let mut seqs: Vec<_> = std::fs::read_dir(&cats[0])
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("images").is_dir())
+        .collect();
+    seqs.sort();
+    for (k, seq) in seqs.iter().take(2).enumerate() {
+        let inst = format!("obj{k}");
+        let frames = seq.join("images");
+        let mut f: Vec<_> = std::fs::read_dir(&frames)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        f.sort();
+        let to = dir.join(&inst);
+        std::fs::create_dir_all(&to).unwrap();
+        for p in f.into_iter().take(per) {
+            let t = to.join(p.file_name().unwrap());
+            std::fs::copy(&p, &t).unwrap();
+            out.push(t);
+        }
+    }
+    out
+}
+
+#[test]
+fn index_a_folder_append_and_refusals() {
+    let _g = SERIAL.lock();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let synth = d.join("synth");
+    ok(&[
+        "synth",
+        "--out",
+        s(&synth),
+        "--categories",
+        "1",
+        "--instances-per-category",
+        "2",
+        "--frames",
+        "4",
+        "--size",
+        "64",
+    ]);
+    let folder = d.join("photos");
+    let imgs = image_folder(&synth, &folder, 3);
+    std::fs::write(folder.join("notes.txt"), "not an image").unwrap();
+    std::fs::write(folder.join("obj0/broken.png"), b"\x89PNG garbage").unwrap();
+    let ix = d.join("ix");
+    let index = |extra: &[&str]| {
+        let mut v = vec![
+            "index",
+            "--images",
+            s(&folder),
+            "--model",
+            "pretrained",
+            "--out",
+            s(&ix),
+        ];
+        v.extend(extra);
+        ok(&v)
+    };
+    let out = index(&["--chunk", "2"]);
+    assert!(out.contains("indexed 6 new images"), "{out}");
+    assert!(out.contains("skipped 1 files that are not images"), "{out}");
+    assert!(
+        out.contains("skipped 1 unreadable images") && out.contains("broken.png"),
+        "{out}"
+    );
+    let recs = std::fs::read_to_string(ix.join("seg-000000.jsonl")).unwrap();
+    assert!(recs.contains("\"instance\":\"obj0\""), "{recs}");
+    // Re-run: nothing new; a new image: just that one.
+    let out = index(&[]);
+    assert!(
+        out.contains("indexed 0 new images") && out.contains("(6 already there)"),
+        "{out}"
+    );
+    std::fs::copy(&imgs[0], folder.join("obj1/extra.png")).unwrap();
+    let out = index(&[]);
+    assert!(
+        out.contains("indexed 1 new images") && out.contains("7 in the index"),
+        "{out}"
+    );
+
+    // A query from the folder does not rank itself; its copy ranks first.
+    let res = d.join("res.jsonl");
+    ok(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--query",
+        s(&imgs[0]),
+        "--k",
+        "6",
+        "--out",
+        s(&res),
+    ]);
+    let ranked = lines(&res)[0]["ranked"].as_array().unwrap().clone();
+    assert_eq!(ranked.len(), 6);
+    assert_eq!(ranked[0]["path"], "obj1/extra.png");
+    assert!((ranked[0]["global"].as_f64().unwrap() - 1.0).abs() < 1e-5);
+    let own = format!("obj0/{}", imgs[0].file_name().unwrap().to_str().unwrap());
+    assert!(
+        ranked.iter().all(|h| h["path"] != own.as_str()),
+        "{ranked:?}"
+    );
+    // Seven images in chunks of 2 (the broken one shares the first), then
+    // the appended one: five segments.
+    let segs = json(&ix.join("index.json"))["segments"].clone();
+    assert_eq!(segs.as_array().unwrap().len(), 5, "{segs}");
+    // The pretrained backbone has no local head: no reranking.
+    let err = fails(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--query",
+        s(&imgs[0]),
+        "--rerank",
+        "pretrained",
+        "--out",
+        s(&d.join("x.jsonl")),
+    ]);
+    assert!(err.contains("pretrained"), "{err}");
+    // Another folder into this index: refused, naming both roots.
+    let other = d.join("other");
+    image_folder(&synth, &other, 1);
+    let err = fails(&[
+        "index",
+        "--images",
+        s(&other),
+        "--model",
+        "pretrained",
+        "--out",
+        s(&ix),
+    ]);
+    assert!(err.contains("make another index"), "{err}");
+    // A folder without images: an error, and no index left behind.
+    let empty = d.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("a.txt"), "x").unwrap();
+    let e_ix = d.join("e-ix");
+    let err = fails(&[
+        "index",
+        "--images",
+        s(&empty),
+        "--model",
+        "pretrained",
+        "--out",
+        s(&e_ix),
+    ]);
+    assert!(err.contains("no images"), "{err}");
+    assert!(!e_ix.exists());
+    // Only broken images: an error, and no index left behind.
+    std::fs::write(empty.join("b.jpg"), b"not a jpeg").unwrap();
+    let err = fails(&[
+        "index",
+        "--images",
+        s(&empty),
+        "--model",
+        "pretrained",
+        "--out",
+        s(&e_ix),
+    ]);
+    assert!(
+        err.contains("could be read") && err.contains("b.jpg"),
+        "{err}"
+    );
+    assert!(!e_ix.exists());
+    // A folder that is not an index is not written into.
+    let err = fails(&[
+        "index",
+        "--images",
+        s(&folder),
+        "--model",
+        "pretrained",
+        "--out",
+        s(&empty),
+    ]);
+    assert!(err.contains("not an epirank index"), "{err}");
+}
