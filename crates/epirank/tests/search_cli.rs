@@ -165,6 +165,7 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
     );
     // An existing results file is kept unless --force.
     assert!(fails(&args).contains("--force"));
+    check_report(d, &ix, &test, &model);
 
     // A reranker other than the index's model is refused, naming both.
     let other = g.join("model.safetensors");
@@ -236,6 +237,91 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
     ]);
     assert!(err.contains("nope.png"), "{err}");
     assert!(!d.join("y.jsonl").exists());
+}
+
+/// The report of a reranked search is self-contained (every image a data
+/// URI, no script, nothing to fetch), holds the attention figures, and
+/// renders in a real browser to a picture that is not blank.
+fn check_report(d: &Path, ix: &Path, test: &Path, model: &Path) {
+    let report = d.join("report.html");
+    let out = ok(&[
+        "search",
+        "--index",
+        s(ix),
+        "--queries",
+        s(test),
+        "--k",
+        "10",
+        "--rerank-k",
+        "5",
+        "--rerank",
+        s(model),
+        "--score",
+        "logit",
+        "--out",
+        s(&d.join("rep.jsonl")),
+        "--report",
+        s(&report),
+        "--report-queries",
+        "3",
+    ]);
+    assert!(out.contains("report.html"), "{out}");
+    let html = std::fs::read_to_string(&report).unwrap();
+    for attr in ["src=", "href=", "url(", "@import"] {
+        for (at, _) in html.match_indices(attr) {
+            let rest = html[at + attr.len()..].trim_start_matches(['"', '\'']);
+            assert!(
+                rest.starts_with("data:"),
+                "{attr} at {at}: {}",
+                &rest[..40.min(rest.len())]
+            );
+        }
+    }
+    assert!(
+        !html.contains("<script") && !html.contains("<link"),
+        "no scripts, no links"
+    );
+    assert_eq!(html.matches("<h2>").count(), 3);
+    for part in [
+        "global ranking",
+        "reranked",
+        "predicted cross-attention",
+        "ground-truth epipolar guides",
+        "its true epipolar line",
+        "non-matching pair",
+        "class=\"match\"",
+        "class=\"non\"",
+    ] {
+        assert!(html.contains(part), "{part} missing");
+    }
+    let shot = d.join("shot.png");
+    let profile = d.join("chromium-profile");
+    let st = std::process::Command::new("chromium")
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--window-size=1200,1600",
+            &format!("--user-data-dir={}", s(&profile)),
+            &format!("--screenshot={}", s(&shot)),
+            &format!("file://{}", s(&report)),
+        ])
+        .output()
+        .expect("chromium is missing: run scripts/setup.sh, which installs it");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let img = image::open(&shot).unwrap().to_rgb8();
+    let colours: std::collections::HashSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+    let inked = img.pixels().filter(|p| p.0 != [250, 250, 250]).count();
+    assert!(colours.len() > 200, "{} colours: blank?", colours.len());
+    let pixels = (img.width() * img.height()) as usize;
+    assert!(
+        inked * 10 > pixels,
+        "{inked} of {pixels} pixels off the background: blank?"
+    );
 }
 
 /// A few of a synthetic benchmark's frames copied into `<dir>/<instance>/`.

@@ -11,13 +11,20 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use epirank_data::manifest::Manifest;
-use epirank_search::{embed_queries, search, Index, Query, Reranker, SearchOptions};
+use epirank_geometry::Camera;
+use epirank_search::{
+    embed_queries, search, write_report, Index, Query, ReportQuery, ReportSpec, Reranker,
+    SearchOptions,
+};
 use epirank_train::evaluate::Score;
 use epirank_train::extract::{sha256_file, Extractor};
 use epirank_train::output::emit;
 use serde_json::json;
 
 use crate::device::DeviceOpts;
+
+/// A query's instance and camera, where known (the report's borders and lines).
+type Known = (Option<String>, Option<Camera>);
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum ScoreArg {
@@ -59,7 +66,20 @@ pub struct SearchArgs {
     /// Results file (JSONL).
     #[arg(long)]
     out: PathBuf,
-    /// Overwrite an existing results file.
+    /// Also write a self-contained HTML report: top results before and after
+    /// reranking, and the attention figures of a few pairs.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Queries in the report.
+    #[arg(long, default_value_t = 20)]
+    report_queries: usize,
+    /// Results per row in the report.
+    #[arg(long, default_value_t = 8)]
+    report_k: usize,
+    /// Queries whose attention figures the report draws (with --rerank).
+    #[arg(long, default_value_t = 2)]
+    report_pairs: usize,
+    /// Overwrite an existing results file (and report).
     #[arg(long)]
     force: bool,
     #[command(flatten)]
@@ -67,11 +87,13 @@ pub struct SearchArgs {
 }
 
 pub fn run(a: SearchArgs) -> Result<()> {
-    if a.out.exists() && !a.force {
-        bail!(
-            "{} exists: pass --force to overwrite it, or choose another --out",
-            a.out.display()
-        );
+    for p in std::iter::once(&a.out).chain(&a.report) {
+        if p.exists() && !a.force {
+            bail!(
+                "{} exists: pass --force to overwrite it, or choose another path",
+                p.display()
+            );
+        }
     }
     let device = a.device.resolve()?;
     let index = Index::open(&a.index)?;
@@ -117,20 +139,35 @@ pub fn run(a: SearchArgs) -> Result<()> {
         }
         None => None,
     };
-    // (name, file, stored position) of every query.
-    let items: Vec<(String, PathBuf)> = match &a.queries {
+    // (name, file) of every query, and its instance and camera where known.
+    let (items, known): (Vec<(String, PathBuf)>, Vec<Known>) = match &a.queries {
         Some(m) => {
             let m = Manifest::read(m, None)?;
             (0..m.len())
                 .filter(|&i| a.split.as_ref().is_none_or(|s| &m.records[i].split == s))
-                .map(|i| (m.records[i].path.clone(), m.image_path(i)))
-                .collect()
+                .map(|i| {
+                    let r = &m.records[i];
+                    (
+                        (r.path.clone(), m.image_path(i)),
+                        (Some(r.instance.clone()), r.camera.clone()),
+                    )
+                })
+                .unzip()
         }
         None => a
             .query
             .iter()
-            .map(|p| (p.to_string_lossy().into_owned(), p.clone()))
-            .collect(),
+            .map(|p| {
+                let rec = index.position_of_file(p).map(|i| &index.records[i]);
+                (
+                    (p.to_string_lossy().into_owned(), p.clone()),
+                    (
+                        rec.map(|r| r.instance.clone()),
+                        rec.and_then(|r| r.camera.clone()),
+                    ),
+                )
+            })
+            .unzip(),
     };
     if items.is_empty() {
         bail!("no queries (is --split right?)");
@@ -174,6 +211,7 @@ pub fn run(a: SearchArgs) -> Result<()> {
         embed_queries(&index, ex, &fresh_files, fresh_names, device)?
     }
     .into_iter();
+    let files: Vec<PathBuf> = items.iter().map(|(_, f)| f.clone()).collect();
     let queries: Vec<Query> = items
         .into_iter()
         .zip(stored)
@@ -207,6 +245,47 @@ pub fn run(a: SearchArgs) -> Result<()> {
     }
     epirank_train::output::write_atomic(&a.out, text.as_bytes())?;
     let secs = t0.elapsed().as_secs_f64();
+    if let Some(rp) = &a.report {
+        let rq: Vec<ReportQuery> = queries
+            .iter()
+            .zip(&results)
+            .zip(files)
+            .zip(known)
+            .map(|(((query, hits), file), (label, camera))| ReportQuery {
+                query,
+                file,
+                label,
+                camera,
+                hits,
+            })
+            .collect();
+        let spec = ReportSpec {
+            title: format!("epirank search: {}", a.index.display()),
+            subtitle: format!(
+                "{} images indexed with {}; {} queries, top {} by the global descriptor{}",
+                index.len(),
+                index.info.model,
+                queries.len(),
+                a.k,
+                match &rr {
+                    Some(r) => format!(
+                        ", the top {} reranked by the RRT ({})",
+                        opt.rerank_k,
+                        match r.score {
+                            Score::Logit => "match logit".to_string(),
+                            Score::Fused { w } => format!("cos / 0.05 + {w} · logit"),
+                        }
+                    ),
+                    None => String::new(),
+                }
+            ),
+            show_k: a.report_k,
+            max_queries: a.report_queries,
+            pairs: a.report_pairs,
+        };
+        write_report(rp, &index, &rq, rr.as_ref().map(|r| r.model), &spec)?;
+        emit(&format!("report: {}\n", rp.display()));
+    }
     let how = match &rr {
         Some(r) => format!(
             ", the top {} reranked by {} ({})",
