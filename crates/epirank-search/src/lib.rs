@@ -13,5 +13,5 @@ pub mod report;
 pub mod search;
 
 pub use index::{build_index, Index, IndexConfig, IndexInfo, IndexReport, Source};
-pub use report::{write_report, ReportQuery, ReportSpec};
+pub use report::{index_and_report, write_report, ReportQuery, ReportSpec};
 pub use search::{embed_queries, search, Hit, Query, Reranker, SearchOptions};

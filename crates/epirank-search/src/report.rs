@@ -376,6 +376,80 @@ pub fn write_report(
     Ok(())
 }
 
+/// Indexes the images of `manifest` with `model` into `index_dir`
+/// (resumable) and writes the report of `queries` of its images (spread
+/// evenly over the manifest) searched against it, the global top
+/// `rerank_k` rescored by `model` with `score`: what the demo shows of its
+/// reranker.
+#[allow(clippy::too_many_arguments)]
+pub fn index_and_report(
+    manifest: &Path,
+    model: &Path,
+    index_dir: &Path,
+    report: &Path,
+    queries: usize,
+    rerank_k: usize,
+    score: epirank_train::evaluate::Score,
+    device: Device,
+) -> Result<()> {
+    use crate::index::{build_index, IndexConfig, Source};
+    use crate::search::{search, Reranker, SearchOptions};
+    let name = model.to_string_lossy().into_owned();
+    build_index(&IndexConfig::new(
+        Source::Manifest(manifest.to_path_buf()),
+        name.clone(),
+        index_dir.to_path_buf(),
+        device,
+    ))?;
+    let index = Index::open(index_dir)?;
+    let ex = epirank_train::extract::Extractor::new(&name, index.info.image_size, device)?;
+    let n = index.len();
+    let step = (n / queries.max(1)).max(1);
+    let picked: Vec<usize> = (0..n).step_by(step).take(queries).collect();
+    let qs: Vec<Query> = picked
+        .iter()
+        .map(|&i| Query::from_index(&index, i, index.records[i].path.clone()))
+        .collect();
+    let rr = Reranker {
+        model: &ex.model,
+        score,
+    };
+    let opt = SearchOptions {
+        k: rerank_k.max(8),
+        rerank_k,
+    };
+    let results = search(&index, &qs, Some(&rr), &opt)?;
+    let rq: Vec<ReportQuery> = qs
+        .iter()
+        .zip(&results)
+        .zip(&picked)
+        .map(|((q, hits), &i)| ReportQuery {
+            query: q,
+            file: index.info.root.join(&index.records[i].path),
+            label: Some(index.records[i].instance.clone()),
+            camera: index.records[i].camera.clone(),
+            hits,
+        })
+        .collect();
+    let spec = ReportSpec {
+        title: format!("epirank: the reranker {}", model.display()),
+        subtitle: format!(
+            "{} queries of {} against its {} images; the global top {rerank_k} reranked ({})",
+            qs.len(),
+            manifest.display(),
+            n,
+            match score {
+                epirank_train::evaluate::Score::Logit => "match logit".to_string(),
+                epirank_train::evaluate::Score::Fused { w } => format!("cos / 0.05 + {w} · logit"),
+            }
+        ),
+        show_k: 8,
+        max_queries: queries,
+        pairs: 2,
+    };
+    write_report(report, &index, &rq, Some(&ex.model), &spec)
+}
+
 /// The attention figures (Fig. 4–6) of the query and one candidate.
 #[allow(clippy::too_many_arguments)]
 fn pair_figure(

@@ -268,6 +268,14 @@ fn demo_runs_and_reruns_from_what_is_done() {
         text.contains("summary.json") && text.contains("RRT w/ Epipolar Loss"),
         "{text}"
     );
+    // It ends with the report of its reranker (the live RRT here: the
+    // shipped one is for another test split).
+    assert!(text.contains("report.html"), "{text}");
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(
+        html.contains("rrt-frozen/run/model.safetensors")
+            && html.contains("predicted cross-attention")
+    );
     let summary = json(&out.join("summary.json"));
     let methods = row_methods(&summary);
     assert_eq!(
