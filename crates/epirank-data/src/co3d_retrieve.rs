@@ -20,6 +20,13 @@
 //! frame number). A sequence is skipped when some target has no frame within
 //! [`AZIMUTH_TOLERANCE_DEG`] — its coverage of the circle is too small.
 //!
+//! # Overlap Score
+//!
+//! For every kept instance whose sequence has a point cloud, the Overlap
+//! Score of its five views (`epirank_geometry::overlap`) goes into
+//! [`OVERLAP_FILE`] beside the manifests (the manifests themselves are
+//! unchanged), and `epirank eval` reports R@1 by its bins.
+//!
 //! # Split
 //!
 //! Within each category, sequences (one per object instance) are sorted by
@@ -58,6 +65,13 @@ pub const VIEW_SPACING_DEG: f64 = 72.0;
 /// sequence's coverage is too small and it is skipped (a quarter spacing,
 /// so that the chosen frames are always distinct).
 pub const AZIMUTH_TOLERANCE_DEG: f64 = 18.0;
+
+/// The per-instance Overlap Scores (Appendix E) beside the manifests, for
+/// the instances whose sequence has a point cloud:
+/// `{"format": …, "instances": {"<instance>": score, …}}`.
+pub const OVERLAP_FILE: &str = "overlap.json";
+/// Format tag of [`OVERLAP_FILE`].
+pub const OVERLAP_FORMAT: &str = "epirank-overlap/1";
 
 /// Options of [`build_co3d_retrieve`].
 #[derive(Debug, Clone, Default, Serialize)]
@@ -244,6 +258,7 @@ pub fn build_co3d_retrieve(
     let mut seen = 0;
     let mut unused = 0;
     let mut found = BTreeSet::new();
+    let mut overlap: BTreeMap<String, f64> = BTreeMap::new();
     let test_rank: Option<BTreeMap<&str, usize>> = options.test_instances.as_ref().map(|t| {
         let mut m = BTreeMap::new();
         for i in t {
@@ -308,6 +323,21 @@ pub fn build_co3d_retrieve(
                 trained += 1;
             }
             found.insert(instance.clone());
+            if let Some(pts) = &points {
+                let views: Vec<Camera> = selected
+                    .iter()
+                    .filter_map(|s| {
+                        seq.iter()
+                            .position(|f| f.frame_number == s.frame_number)
+                            .map(|k| cams[k].clone())
+                    })
+                    .collect();
+                let pts: Vec<Point3<f64>> =
+                    pts.iter().map(|p| Point3::new(p[0], p[1], p[2])).collect();
+                if let Some(os) = epirank_geometry::overlap_score(&pts, &views) {
+                    overlap.insert(instance.clone(), os);
+                }
+            }
             for s in selected {
                 let (k, f) = seq
                     .iter()
@@ -366,12 +396,24 @@ pub fn build_co3d_retrieve(
     };
     std::fs::create_dir_all(out).map_err(|e| DataError::io(out, e))?;
     let summary_json = serde_json::to_string_pretty(&summary).expect("summary serialises") + "\n";
-    for (name, text) in [
+    let mut files = vec![
         ("train.jsonl", to_jsonl(&train)),
         ("test.jsonl", to_jsonl(&test)),
         (DATASET_INFO, dataset_info_json(&root_abs)),
         ("summary.json", summary_json),
-    ] {
+    ];
+    if !overlap.is_empty() {
+        let doc = serde_json::json!({
+            "format": OVERLAP_FORMAT,
+            "definition": "mean pairwise IoU of the point-cloud points the instance's views see (epirank_geometry::overlap)",
+            "instances": overlap,
+        });
+        files.push((
+            OVERLAP_FILE,
+            serde_json::to_string_pretty(&doc).expect("overlap serialises") + "\n",
+        ));
+    }
+    for (name, text) in files {
         write_atomic(&out.join(name), text.as_bytes())?;
     }
     Ok(summary)

@@ -28,6 +28,7 @@ pub mod error;
 pub mod fundamental;
 pub mod guide;
 pub mod json;
+pub mod overlap;
 pub mod plane;
 pub mod transform;
 
@@ -44,6 +45,7 @@ pub use fundamental::{
 };
 pub use guide::{epipolar_guides, EpipolarGuides, FeatureGrid, GuideRule};
 pub use json::camera_pair_from_json;
+pub use overlap::{overlap_score, visible_points};
 pub use plane::{
     epipolar_plane_angles, random_fundamental, random_pixel, PlaneAngleFrame, PlaneAngles,
 };

@@ -10,13 +10,16 @@
 //! appear in its own list (ignored), and gallery items missing from a
 //! partial list rank after all listed ones, in manifest order.
 //! `metrics.json` holds `{"R@1", "R@10", "R@50", "mAP"}` in percent, plus
-//! counts and per-category rows. These formats are a stable interface.
+//! counts and per-category rows, and — where the dataset folder has the
+//! instances' Overlap Scores (`overlap.json`, Appendix E) — R@1 by
+//! overlap bin (`r1_by_overlap`). These formats are a stable interface.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use epirank_data::manifest::Manifest;
+use epirank_retrieval::metrics::{r_at_1_by_overlap, OverlapBins, OverlapRecall};
 use epirank_retrieval::{
     descriptor_ranks, per_category, ranking_ranks, store, Metrics, QueryRanks,
 };
@@ -96,17 +99,113 @@ pub fn evaluate(
             cat_json.insert(cat_label[&c.category].to_string(), mm.to_json());
         }
     }
+    let by_overlap = overlap_recall(manifest_path, &m, &idx, &ranks)?;
     let mut out = overall.to_json();
     out["source"] = source;
     out["manifest"] = json!(manifest_path);
     out["manifest_hash"] = json!(m.hash);
     out["split"] = json!(m.records[idx[0]].split);
     out["per_category"] = Value::Object(cat_json);
+    let mut text = table(&rows);
+    if let Some(o) = &by_overlap {
+        out["r1_by_overlap"] = serde_json::to_value(o)?;
+        text += &overlap_table(o);
+    }
     Ok(Evaluation {
         json: out,
-        table: table(&rows),
+        table: text,
         excluded: overall.n_excluded,
     })
+}
+
+/// R@1 by Overlap-Score bin (Appendix E; bins: [`overlap_bins`]) where
+/// the dataset folder has the scores (`overlap.json` beside the manifest,
+/// written by `epirank dataset co3d-retrieve`); queries of instances
+/// without a score are left out.
+fn overlap_recall(
+    manifest_path: &Path,
+    m: &Manifest,
+    idx: &[usize],
+    ranks: &[QueryRanks],
+) -> Result<Option<OverlapRecall>> {
+    let file = manifest_path
+        .parent()
+        .unwrap_or_else(|| Path::new("."))
+        .join(epirank_data::co3d_retrieve::OVERLAP_FILE);
+    if !file.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let v: Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: malformed JSON", file.display()))?;
+    if v["format"] != epirank_data::co3d_retrieve::OVERLAP_FORMAT {
+        bail!(
+            "{}: format {}, expected {:?}",
+            file.display(),
+            v["format"],
+            epirank_data::co3d_retrieve::OVERLAP_FORMAT
+        );
+    }
+    let scores = v["instances"]
+        .as_object()
+        .with_context(|| format!("{}: missing object field \"instances\"", file.display()))?;
+    let (mut r, mut os) = (Vec::new(), Vec::new());
+    for (k, &i) in idx.iter().enumerate() {
+        if let Some(x) = scores.get(&m.records[i].instance) {
+            let x = x.as_f64().with_context(|| {
+                format!(
+                    "{}: the score of {:?} is not a number",
+                    file.display(),
+                    m.records[i].instance
+                )
+            })?;
+            r.push(ranks[k].clone());
+            os.push(x);
+        }
+    }
+    if r.is_empty() {
+        return Ok(None);
+    }
+    let all: Vec<f64> = scores.values().filter_map(Value::as_f64).collect();
+    Ok(Some(r_at_1_by_overlap(&r, &os, &overlap_bins(&all))?))
+}
+
+/// Appendix E's rule for the bins: 10 uniform bins between limits outside
+/// which fewer than 1 % of the instances fall — [0.2, 0.8] on CO3D; here
+/// the 1st and 99th percentiles of the dataset's scores (to 0.01), since a
+/// synthetic benchmark's views overlap differently. The paper's own bins
+/// when the percentiles do not give a range.
+fn overlap_bins(scores: &[f64]) -> OverlapBins {
+    let mut v: Vec<f64> = scores.iter().copied().filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    if v.len() < 2 {
+        return OverlapBins::default();
+    }
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    let (lo, hi) = (
+        (q(0.01) * 100.0).floor() / 100.0,
+        (q(0.99) * 100.0).ceil() / 100.0,
+    );
+    OverlapBins::uniform(lo, hi, 10).unwrap_or_default()
+}
+
+fn overlap_table(o: &OverlapRecall) -> String {
+    let mut s = String::from("\n| Overlap Score | queries |    R@1 |\n|---|---|---|\n");
+    let row = |b: &epirank_retrieval::metrics::BinRecall, name: String| {
+        format!(
+            "| {name} | {} | {} |\n",
+            b.n_queries,
+            b.r_at_1
+                .map_or("–".to_string(), |r| format!("{:>6.2}", 100.0 * r))
+        )
+    };
+    s += &row(&o.below, format!("< {:.2}", o.below.hi));
+    for b in &o.bins {
+        s += &row(b, format!("{:.2}–{:.2}", b.lo, b.hi));
+    }
+    s += &row(&o.above, format!("> {:.2}", o.above.lo));
+    s
 }
 
 /// Indices of the manifest records in the evaluated split.

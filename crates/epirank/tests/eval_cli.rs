@@ -20,6 +20,10 @@ fn dataset(dir: &Path) -> PathBuf {
     out
 }
 
+fn json_file(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
 fn metrics(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
 }
@@ -148,6 +152,23 @@ fn rankings_and_stores_evaluate_to_the_expected_metrics() {
         s(&e3),
     ]);
     assert_eq!(metrics(&e3)["mAP"], 100.0);
+    // The builder wrote every instance's Overlap Score (Appendix E) beside
+    // the manifests; eval reports R@1 by its bins, every query in one.
+    let os = json_file(&test.parent().unwrap().join("overlap.json"));
+    let scores = os["instances"].as_object().unwrap();
+    assert_eq!(scores.len(), 8, "2 categories × 4 instances");
+    assert!(scores
+        .values()
+        .all(|v| (0.0..=1.0).contains(&v.as_f64().unwrap())));
+    let by = &metrics(&e3)["r1_by_overlap"];
+    let bins = by["bins"].as_array().unwrap();
+    assert_eq!(bins.len(), 10);
+    let n = |b: &serde_json::Value| b["n_queries"].as_u64().unwrap();
+    let total: u64 = bins.iter().map(n).sum::<u64>() + n(&by["below"]) + n(&by["above"]);
+    assert_eq!(total as usize, m.len());
+    assert!(bins
+        .iter()
+        .all(|b| b["r_at_1"].is_null() || b["r_at_1"] == 1.0));
     // A store made from another manifest is refused, saying so.
     write_store(&st, &global, None, &meta("0123")).unwrap();
     let err = fails(&[

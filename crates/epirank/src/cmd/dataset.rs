@@ -141,7 +141,16 @@ pub fn run(args: DatasetArgs) -> Result<()> {
                     summary.unused
                 ));
             }
-            emit(&format!("wrote {}/{{train,test}}.jsonl\n", out.display()));
+            let os = out.join(epirank_data::co3d_retrieve::OVERLAP_FILE);
+            emit(&format!(
+                "wrote {}/{{train,test}}.jsonl{}\n",
+                out.display(),
+                if os.is_file() {
+                    " and the instances' Overlap Scores (overlap.json; eval reports R@1 by them)"
+                } else {
+                    " (no point clouds: no Overlap Scores)"
+                }
+            ));
             Ok(())
         }
         DatasetCommand::Sop {
