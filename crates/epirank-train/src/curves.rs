@@ -176,6 +176,223 @@ where
     Ok(())
 }
 
+/// One point of a data-scaling curve: a finished `train rerank` run.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ScalingPoint {
+    pub run: std::path::PathBuf,
+    /// Instances of its training manifest (validation carve-out included).
+    pub instances: usize,
+    /// `plain`, or `aug N` for a run on N cached augmented views.
+    pub recipe: String,
+    /// Validation R@1 at the selected epochs: global, pure RRT, fused.
+    pub val: [f64; 3],
+    /// Test R@1: global, pure RRT, fused.
+    pub test: [f64; 3],
+}
+
+/// Reads the scaling point of the finished RRT run folder `run`.
+pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
+    use anyhow::Context;
+    let read = |name: &str| -> Result<Value> {
+        let p = run.join(name);
+        let t = std::fs::read_to_string(&p).with_context(|| {
+            format!(
+                "reading {} (is {} a finished `train rerank` run?)",
+                p.display(),
+                run.display()
+            )
+        })?;
+        serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", p.display()))
+    };
+    let (config, metrics, state) = (
+        read("config.json")?,
+        read("metrics.json")?,
+        read("state.json")?,
+    );
+    let num = |v: &Value, what: &str| -> Result<f64> {
+        v.as_f64()
+            .with_context(|| format!("{}: no number at {what}", run.display()))
+    };
+    let manifest = config["data"]["train_manifest"]
+        .as_str()
+        .with_context(|| format!("{}: config.json has no data.train_manifest", run.display()))?;
+    let m = epirank_data::manifest::Manifest::read(std::path::Path::new(manifest), None)?;
+    let instances = m
+        .records
+        .iter()
+        .map(|r| r.instance.as_str())
+        .collect::<std::collections::BTreeSet<_>>()
+        .len();
+    let aug = config["config"]["aug_views"].as_u64().unwrap_or(0);
+    let log: Vec<Value> = std::fs::read_to_string(run.join("log.jsonl"))?
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(serde_json::from_str)
+        .collect::<std::result::Result<_, _>>()?;
+    let at = |sel: &Value, key: &str| -> Result<f64> {
+        let e = sel["epoch"]
+            .as_u64()
+            .with_context(|| format!("{}: state.json has no selected epoch", run.display()))?;
+        let rec = log
+            .get(e as usize)
+            .with_context(|| format!("{}: log.jsonl has no epoch {e}", run.display()))?;
+        num(&rec[key], key)
+    };
+    let fused_sel = &state["alt_best"]["fused"];
+    Ok(ScalingPoint {
+        run: run.to_path_buf(),
+        instances,
+        recipe: if aug > 0 {
+            format!("aug {aug}")
+        } else {
+            "plain".into()
+        },
+        val: [
+            at(&state["best"], "val_global_R@1")?,
+            at(&state["best"], "val_R@1")?,
+            at(fused_sel, "val_fused_R@1")?,
+        ],
+        test: [
+            num(&metrics["global"]["R@1"], "metrics.json global.R@1")?,
+            num(&metrics["R@1"], "metrics.json R@1")?,
+            num(&metrics["fused"]["R@1"], "metrics.json fused.R@1")?,
+        ],
+    })
+}
+
+/// The data-scaling curves (issue #10): R@1 of the global ranking, the pure
+/// RRT and the fused score against training instances (log scale), on
+/// validation (left) and test (right); one line per recipe, dashed for
+/// augmented ones.
+pub fn scaling_png(points: &[ScalingPoint], title: &str) -> Result<Vec<u8>> {
+    fonts();
+    let (w, h) = (1000u32, 420u32);
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
+        let root = root
+            .titled(title, ("sans-serif", 18))
+            .map_err(|e| anyhow!("drawing: {e}"))?;
+        let (left, right) = root.split_horizontally(w / 2);
+        scaling_panel(&left, "validation R@1 (%)", points, |p| p.val)?;
+        scaling_panel(&right, "test R@1 (%)", points, |p| p.test)?;
+        root.present().map_err(|e| anyhow!("drawing: {e}"))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, rgb).ok_or_else(|| anyhow!("image buffer"))?;
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    Ok(png)
+}
+
+fn scaling_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    caption: &str,
+    points: &[ScalingPoint],
+    y: impl Fn(&ScalingPoint) -> [f64; 3],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("drawing: {e}");
+    let xs = points.iter().map(|p| p.instances as f64);
+    let (x0, x1) = xs.fold((f64::INFINITY, 0.0f64), |(a, b), x| (a.min(x), b.max(x)));
+    let (x0, x1) = if x0.is_finite() {
+        (x0 / 1.3, x1 * 1.3)
+    } else {
+        (1.0, 10.0)
+    };
+    let ys = points.iter().flat_map(|p| y(p).to_vec());
+    let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    let (lo, hi) = if lo.is_finite() {
+        // Room below the lowest point for the legend.
+        ((lo - 14.0).max(0.0), (hi + 4.0).min(100.0))
+    } else {
+        (0.0, 100.0)
+    };
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 15))
+        .margin(10)
+        .x_label_area_size(34)
+        .y_label_area_size(44)
+        .build_cartesian_2d((x0..x1).log_scale(), lo..hi)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("training instances (log scale)")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(err)?;
+    // The log axis labels only powers of ten: name every measured count.
+    let mut counts: Vec<usize> = points.iter().map(|p| p.instances).collect();
+    counts.sort();
+    counts.dedup();
+    chart
+        .draw_series(counts.iter().map(|&n| {
+            Text::new(
+                format!("{n}"),
+                (n as f64, lo + 0.5),
+                ("sans-serif", 13).into_font().color(&BLACK.mix(0.7)),
+            )
+        }))
+        .map_err(err)?;
+    let mut recipes: Vec<&str> = points.iter().map(|p| p.recipe.as_str()).collect();
+    recipes.sort();
+    recipes.dedup();
+    let names = ["global", "RRT", "fused RRT"];
+    let colours = [&BLACK, &RED, &BLUE];
+    for recipe in recipes {
+        let mut mine: Vec<&ScalingPoint> = points.iter().filter(|p| p.recipe == recipe).collect();
+        mine.sort_by_key(|p| p.instances);
+        for (k, (name, c)) in names.iter().zip(colours).enumerate() {
+            // The global ranking does not depend on the RRT's recipe.
+            if k == 0 && recipe != "plain" {
+                continue;
+            }
+            let pts: Vec<(f64, f64)> = mine.iter().map(|p| (p.instances as f64, y(p)[k])).collect();
+            let label = if recipe == "plain" {
+                name.to_string()
+            } else {
+                format!("{name} ({recipe})")
+            };
+            let style = c.stroke_width(2);
+            if recipe == "plain" {
+                chart
+                    .draw_series(LineSeries::new(pts.iter().copied(), style))
+                    .map_err(err)?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], style));
+            } else {
+                chart
+                    .draw_series(DashedLineSeries::new(pts.iter().copied(), 6, 4, style))
+                    .map_err(err)?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 6, y)], style));
+            }
+            if recipe == "plain" {
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                    .map_err(err)?;
+            } else {
+                chart
+                    .draw_series(pts.iter().map(|&p| TriangleMarker::new(p, 6, c.filled())))
+                    .map_err(err)?;
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,5 +420,58 @@ mod tests {
         let coloured = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
         assert!(coloured > 5_000, "{coloured} drawn pixels");
         assert!(img.pixels().any(|p| p.0 == [0, 0, 255]), "no blue series");
+    }
+
+    #[test]
+    fn scaling_point_reads_a_run_and_draws() {
+        let d = tempfile::tempdir().unwrap();
+        let data = d.path().join("data");
+        std::fs::create_dir_all(&data).unwrap();
+        let rec = |i: usize| {
+            format!("{{\"path\": \"a{i}.jpg\", \"instance\": \"i{}\", \"category\": \"c\", \"split\": \"train\"}}\n", i / 2)
+        };
+        let manifest = data.join("train.jsonl");
+        std::fs::write(&manifest, (0..6).map(rec).collect::<String>()).unwrap();
+        let run = d.path().join("run");
+        std::fs::create_dir_all(&run).unwrap();
+        let w = |name: &str, v: Value| std::fs::write(run.join(name), v.to_string()).unwrap();
+        w(
+            "config.json",
+            json!({"config": {"aug_views": 4}, "data": {"train_manifest": manifest}}),
+        );
+        w(
+            "metrics.json",
+            json!({"R@1": 50.0, "global": {"R@1": 70.0}, "fused": {"R@1": 71.0}}),
+        );
+        w(
+            "state.json",
+            json!({"best": {"epoch": 1}, "alt_best": {"fused": {"epoch": 0}}}),
+        );
+        let log: String = (0..2)
+            .map(|e| {
+                json!({"epoch": e, "val_R@1": 40.0 + e as f64, "val_global_R@1": 60.0,
+                       "val_fused_R@1": 62.0 - e as f64})
+                .to_string()
+                    + "\n"
+            })
+            .collect();
+        std::fs::write(run.join("log.jsonl"), log).unwrap();
+        let p = scaling_point(&run).unwrap();
+        assert_eq!((p.instances, p.recipe.as_str()), (3, "aug 4"));
+        // Validation at each selection's own epoch.
+        assert_eq!(p.val, [60.0, 41.0, 62.0]);
+        assert_eq!(p.test, [70.0, 50.0, 71.0]);
+        let mut q = p.clone();
+        q.instances = 30;
+        q.recipe = "plain".into();
+        let png = scaling_png(&[p, q], "t").unwrap();
+        let img = image::load_from_memory(&png).unwrap().to_rgb8();
+        assert!(
+            img.pixels().any(|p| p.0 == [255, 0, 0]),
+            "no red RRT series"
+        );
+        // A folder that is not a finished run says which file is missing.
+        let e = format!("{:#}", scaling_point(d.path()).unwrap_err());
+        assert!(e.contains("config.json"), "{e}");
     }
 }

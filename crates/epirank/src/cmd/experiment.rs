@@ -6,8 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+use epirank_train::curves::{scaling_png, scaling_point};
 use epirank_train::experiment::{table1, Method, PresetName, Setting, Table1Config};
-use epirank_train::output::emit;
+use epirank_train::output::{emit, write_atomic, write_json};
 
 use crate::device::DeviceOpts;
 
@@ -21,6 +22,23 @@ pub struct ExperimentArgs {
 enum ExperimentCommand {
     /// Train and evaluate every Table 1 row in the full and masked settings.
     Table1(Table1Args),
+    /// Draw the data-scaling curves of finished `train rerank` runs (R@1 of
+    /// global, RRT and fused against training instances, validation and test).
+    Scaling(ScalingArgs),
+}
+
+#[derive(Args)]
+pub struct ScalingArgs {
+    /// Finished `train rerank` run folders (one point each; their training
+    /// manifests give the instance counts, their configs the recipe).
+    #[arg(long, num_args = 1.., required = true)]
+    runs: Vec<PathBuf>,
+    /// The PNG to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the points as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -51,6 +69,36 @@ pub struct Table1Args {
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
     match args.command {
+        ExperimentCommand::Scaling(a) => {
+            let points = a
+                .runs
+                .iter()
+                .map(|r| scaling_point(r))
+                .collect::<Result<Vec<_>>>()?;
+            let png = scaling_png(&points, "data scaling: R@1 against training instances")?;
+            write_atomic(&a.out, &png)?;
+            let mut t = String::from(
+                "| training instances | recipe | val global | val RRT | val fused | test global | test RRT | test fused |\n|---|---|---|---|---|---|---|---|\n",
+            );
+            for p in &points {
+                t += &format!(
+                    "| {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+                    p.instances,
+                    p.recipe,
+                    p.val[0],
+                    p.val[1],
+                    p.val[2],
+                    p.test[0],
+                    p.test[1],
+                    p.test[2]
+                );
+            }
+            if let Some(j) = &a.json {
+                write_json(j, &points)?;
+            }
+            emit(&format!("{t}wrote {}\n", a.out.display()));
+            Ok(())
+        }
         ExperimentCommand::Table1(a) => {
             let t = table1(&Table1Config {
                 data: a.data,
