@@ -538,6 +538,40 @@ impl Index {
         })
     }
 
+    /// An in-memory index of given parts (benchmarks and tests): `global`
+    /// `[n, info.dim]`, `local` `[n, s², 128]` where `info.local`.
+    pub fn from_parts(
+        info: IndexInfo,
+        records: Vec<ManifestRecord>,
+        global: Vec<f32>,
+        local: Option<Tensor>,
+    ) -> Result<Self> {
+        if global.len() != records.len() * info.dim {
+            bail!(
+                "{} global values for {} records of dimension {}",
+                global.len(),
+                records.len(),
+                info.dim
+            );
+        }
+        if info.local != local.is_some() {
+            bail!("local tokens must be given exactly when info.local is set");
+        }
+        let by_path = records
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (r.path.clone(), i))
+            .collect();
+        Ok(Self {
+            dir: PathBuf::from("(in memory)"),
+            info,
+            records,
+            global,
+            local,
+            by_path,
+        })
+    }
+
     /// Images in the index.
     pub fn len(&self) -> usize {
         self.records.len()

@@ -16,6 +16,26 @@ pub struct BenchArgs {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// One query against a synthetic in-memory index of N images: global top-K, and with the RRT reranking the top K.
+    Search {
+        /// Images in the index.
+        #[arg(long, default_value_t = 100_000)]
+        n: usize,
+        /// Timed queries (the median is reported).
+        #[arg(long, default_value_t = 10)]
+        queries: usize,
+        /// Results per query.
+        #[arg(long, default_value_t = 100)]
+        k: usize,
+        /// Candidates the RRT rescores.
+        #[arg(long, default_value_t = 100)]
+        rerank_k: usize,
+        /// One JSON line instead of text.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        device: DeviceOpts,
+    },
     /// One frozen-RRT training step (loss, backward, clipping, Adam) on random 7×7 maps.
     RrtStep {
         /// Anchors per step (each gives one positive and one negative pair).
@@ -37,6 +57,33 @@ enum BenchCommand {
 
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.command {
+        BenchCommand::Search {
+            n,
+            queries,
+            k,
+            rerank_k,
+            json,
+            device,
+        } => {
+            if n < 2 || queries == 0 || k == 0 {
+                anyhow::bail!("--n must be at least 2, --queries and --k at least 1");
+            }
+            if device.resolve()? != tch::Device::Cpu {
+                anyhow::bail!("bench search runs on the CPU (pass --device cpu)");
+            }
+            let b = epirank_search::bench::bench_search(n, queries, k, rerank_k, 0)?;
+            if json {
+                let mut v = serde_json::to_value(&b)?;
+                v["bench"] = serde_json::json!("search");
+                emit(&format!("{v}\n"));
+            } else {
+                emit(&format!(
+                    "search: 1 query against {} images, {} threads: global top {} {:.1} ms; with the RRT on the top {} {:.1} ms (medians of {})\n",
+                    b.n, b.threads, b.k, b.global_ms, b.rerank_k, b.rerank_ms, b.queries
+                ));
+            }
+            Ok(())
+        }
         BenchCommand::RrtStep {
             batch,
             warmup,
