@@ -11,8 +11,10 @@
 pub mod bench;
 pub mod index;
 pub mod report;
+pub mod run_report;
 pub mod search;
 
 pub use index::{build_index, Index, IndexConfig, IndexInfo, IndexReport, Source};
 pub use report::{index_and_report, write_report, ReportQuery, ReportSpec};
+pub use run_report::write_run_report;
 pub use search::{embed_queries, search, Hit, Query, Reranker, SearchOptions};

@@ -128,6 +128,26 @@ fn overlap_recall(
     idx: &[usize],
     ranks: &[QueryRanks],
 ) -> Result<Option<OverlapRecall>> {
+    let Some(scores) = read_overlap(manifest_path)? else {
+        return Ok(None);
+    };
+    let (mut r, mut os) = (Vec::new(), Vec::new());
+    for (k, &i) in idx.iter().enumerate() {
+        if let Some(&x) = scores.get(&m.records[i].instance) {
+            r.push(ranks[k].clone());
+            os.push(x);
+        }
+    }
+    if r.is_empty() {
+        return Ok(None);
+    }
+    let all: Vec<f64> = scores.values().copied().collect();
+    Ok(Some(r_at_1_by_overlap(&r, &os, &overlap_bins(&all))?))
+}
+
+/// The instances' Overlap Scores of the dataset folder of `manifest_path`
+/// (`overlap.json` beside it), if it has them.
+pub fn read_overlap(manifest_path: &Path) -> Result<Option<BTreeMap<String, f64>>> {
     let file = manifest_path
         .parent()
         .unwrap_or_else(|| Path::new("."))
@@ -150,25 +170,15 @@ fn overlap_recall(
     let scores = v["instances"]
         .as_object()
         .with_context(|| format!("{}: missing object field \"instances\"", file.display()))?;
-    let (mut r, mut os) = (Vec::new(), Vec::new());
-    for (k, &i) in idx.iter().enumerate() {
-        if let Some(x) = scores.get(&m.records[i].instance) {
-            let x = x.as_f64().with_context(|| {
-                format!(
-                    "{}: the score of {:?} is not a number",
-                    file.display(),
-                    m.records[i].instance
-                )
-            })?;
-            r.push(ranks[k].clone());
-            os.push(x);
-        }
+    let mut out = BTreeMap::new();
+    for (k, x) in scores {
+        let x = x
+            .as_f64()
+            .filter(|x| x.is_finite())
+            .with_context(|| format!("{}: the score of {k:?} is not a number", file.display()))?;
+        out.insert(k.clone(), x);
     }
-    if r.is_empty() {
-        return Ok(None);
-    }
-    let all: Vec<f64> = scores.values().filter_map(Value::as_f64).collect();
-    Ok(Some(r_at_1_by_overlap(&r, &os, &overlap_bins(&all))?))
+    Ok(Some(out))
 }
 
 /// Appendix E's rule for the bins: 10 uniform bins between limits outside
@@ -176,7 +186,7 @@ fn overlap_recall(
 /// the 1st and 99th percentiles of the dataset's scores (to 0.01), since a
 /// synthetic benchmark's views overlap differently. The paper's own bins
 /// when the percentiles do not give a range.
-fn overlap_bins(scores: &[f64]) -> OverlapBins {
+pub fn overlap_bins(scores: &[f64]) -> OverlapBins {
     let mut v: Vec<f64> = scores.iter().copied().filter(|x| x.is_finite()).collect();
     v.sort_by(f64::total_cmp);
     if v.len() < 2 {

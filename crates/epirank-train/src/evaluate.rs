@@ -9,7 +9,9 @@ use epirank_geometry::GuideRule;
 use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
 use epirank_model::model::RetrievalModel;
 use epirank_model::rrt::HeadReduction;
-use epirank_retrieval::{merge_reranked_scored, rank_by_scores, ranking_ranks, Metrics};
+use epirank_retrieval::{
+    merge_reranked_scored, rank_by_scores, ranking_ranks, Metrics, QueryRanks,
+};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -88,6 +90,17 @@ impl Rescored {
     /// Metrics of the reranked ranking.
     pub fn metrics(&self, labels: &[u32], ks: &[usize], score: Score) -> Result<Metrics> {
         self.metrics_of(self.rankings(score)?, labels, ks)
+    }
+
+    /// Each query's positive ranks in the reranked ranking (what its
+    /// metrics, PR curve and overlap bins are made of).
+    pub fn query_ranks(&self, labels: &[u32], score: Score) -> Result<Vec<QueryRanks>> {
+        let mut full = vec![Vec::new(); self.n];
+        for (&q, r) in self.queries.iter().zip(self.rankings(score)?) {
+            full[q] = r;
+        }
+        let ranks = ranking_ranks(&full, labels, None)?;
+        Ok(self.queries.iter().map(|&q| ranks[q].clone()).collect())
     }
 
     /// The fusion weight of [`FUSION_WEIGHTS`] with the best R@1 (then

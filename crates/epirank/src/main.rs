@@ -39,6 +39,8 @@ enum Command {
     Index(cmd::index::IndexArgs),
     /// Search an index: global top-K, reranked by the RRT; results as JSONL.
     Search(cmd::search::SearchArgs),
+    /// The HTML report of an experiment folder: table, PR curves, R@1 by Overlap Score, learning curves.
+    Report(cmd::report::ReportArgs),
     /// Model inspection: run the RRT on given tokens (parity checks).
     Model(cmd::model::ModelArgs),
     /// Benchmarks of the hot paths (compare with the PyTorch references in benches/).
@@ -59,6 +61,7 @@ fn main() {
         Command::Extract(args) => cmd::extract::run(args),
         Command::Model(args) => cmd::model::run(args),
         Command::Index(args) => cmd::index::run(args),
+        Command::Report(args) => cmd::report::run(args),
         Command::Search(args) => cmd::search::run(args),
         Command::Synth(args) => cmd::synth::run(args),
         Command::Bench(args) => cmd::bench::run(args),

@@ -276,7 +276,27 @@ fn demo_runs_and_reruns_from_what_is_done() {
         html.contains("rrt-frozen/run/model.safetensors")
             && html.contains("predicted cross-attention")
     );
+    // The run's own report: every live row's test ranks are kept, so it
+    // has their PR curves and R@1 by Overlap Score, and the learning curves.
+    let rep = ok(&["report", "--run", s(&out)]);
+    assert!(rep.contains("4 evaluated rows with stored ranks"), "{rep}");
+    let run_html = std::fs::read_to_string(out.join("report-run.html")).unwrap();
+    for part in [
+        "Precision–recall",
+        "R@1 by Overlap Score",
+        "Learning curves",
+        "<table>",
+    ] {
+        assert!(run_html.contains(part), "{part} missing");
+    }
+    assert!(run_html.matches("data:image/png;base64,").count() >= 5);
+    let ranks = json(&out.join("rows/seed-0/rrt-frozen/ranks.json"));
     let summary = json(&out.join("summary.json"));
+    assert_eq!(
+        ranks["positive_ranks"].as_array().unwrap().len() as u64,
+        summary["rows"][2]["n_queries"].as_u64().unwrap()
+    );
+    assert!(fails(&["report", "--run", s(&out)]).contains("--force"));
     let methods = row_methods(&summary);
     assert_eq!(
         methods,

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use epirank_model::model::{ModelConfig, RetrievalModel};
-use epirank_retrieval::Metrics;
+use epirank_retrieval::{descriptor_ranks, Metrics};
 use serde::Serialize;
 use serde_json::{json, Value};
 use tch::{Device, Tensor};
@@ -292,6 +292,28 @@ pub fn rrt_model(
     Ok((m, run))
 }
 
+/// Format tag of a row's `ranks.json`.
+pub const RANKS_FORMAT: &str = "epirank-ranks/1";
+
+/// The metrics of a row's test ranking, keeping each query's positive
+/// ranks in `<dir>/ranks.json` (`{"format", "manifest", "positive_ranks":
+/// [[…], …]}`, queries in test-manifest order): what `epirank report
+/// --run` draws PR curves and R@1 by Overlap Score from.
+fn ranked_metrics(
+    dir: &Path,
+    sd: &SettingData,
+    ranks: Vec<epirank_retrieval::QueryRanks>,
+) -> Result<Metrics> {
+    let m = Metrics::from_ranks(&ranks, &KS)?;
+    std::fs::create_dir_all(dir)?;
+    let pr: Vec<&[u32]> = ranks.iter().map(|r| r.positive_ranks.as_slice()).collect();
+    write_json(
+        &dir.join("ranks.json"),
+        &json!({"format": RANKS_FORMAT, "manifest": sd.test_manifest.source, "positive_ranks": pr}),
+    )?;
+    Ok(m)
+}
+
 /// The runs of the epipolar row `row` (`rrt-epi`, `rrt-maxepi`): one per
 /// value of the preset's λ sweep (`<row>/lambda-<λ>/run`), or the row's own
 /// run (`<row>/run`, its configured λ) where the preset has one value.
@@ -385,8 +407,11 @@ pub fn run_row(
     let row = match method {
         Method::GlobalPretrained => {
             let pre = epirank_retrieval::store::read_global(&sd.test_store)?;
-            let m =
-                epirank_retrieval::evaluate_descriptors(&pre.data, pre.dim, &sd.test.labels, &KS)?;
+            let m = ranked_metrics(
+                &dir,
+                sd,
+                descriptor_ranks(&pre.data, pre.dim, &sd.test.labels, None)?,
+            )?;
             row_json(
                 method,
                 sd.setting,
@@ -400,7 +425,7 @@ pub fn run_row(
             let (m, run) = global_model(sd, preset, &preset.global, seed, &dir.join("run"), None)?;
             let g = global_descriptors(&m, &sd.test);
             let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
-            let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &sd.test.labels, &KS)?;
+            let met = ranked_metrics(&dir, sd, descriptor_ranks(&gv, 128, &sd.test.labels, None)?)?;
             let wall = logged_seconds(&run) + t0.elapsed().as_secs_f64();
             let mut r = row_json(method, sd.setting, seed, &met, None, wall);
             r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
@@ -549,7 +574,11 @@ fn rrt_row(
     } else {
         (Score::Logit, None)
     };
-    let rm = rescored.metrics(&test.labels, &KS, score)?;
+    let rm = ranked_metrics(
+        &group.join(method.name()),
+        sd,
+        rescored.query_ranks(&test.labels, score)?,
+    )?;
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, seed)?;
     // rrt-fused shares rrt-frozen's training and rrt-fused-epi rrt-epi's:
     // their time is counted there.

@@ -9,6 +9,7 @@ pub mod extract;
 pub mod geometry;
 pub mod index;
 pub mod model;
+pub mod report;
 pub mod search;
 pub mod synth;
 pub mod train;
