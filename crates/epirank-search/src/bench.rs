@@ -114,8 +114,158 @@ pub fn bench_search(
     })
 }
 
+/// Exact against approximate global search of `n` clustered descriptors.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct KnnBench {
+    pub n: usize,
+    pub dim: usize,
+    pub queries: usize,
+    pub k: usize,
+    pub ef_construction: usize,
+    pub ef_search: usize,
+    pub threads: usize,
+    /// Exact scan, queries in blocks of 64: ms per query.
+    pub exact_ms: f64,
+    /// Building the HNSW graph, seconds.
+    pub build_s: f64,
+    /// HNSW search (candidates rescored exactly): ms per query.
+    pub ann_ms: f64,
+    /// Mean fraction of the exact top `k` the approximate top `k` holds.
+    pub recall: f64,
+}
+
+/// Unit descriptors in clusters of 5 (an instance's views): centre + noise.
+fn clustered(n: usize, dim: usize, noise: f32, seed: u64) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut normal = move || -> f32 {
+        // Box–Muller.
+        let (u, v): (f32, f32) = (rng.gen_range(1e-7..1.0), rng.gen());
+        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+    };
+    let unit = |v: &mut [f32]| {
+        let s = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        v.iter_mut().for_each(|x| *x /= s);
+    };
+    let mut out = Vec::with_capacity(n * dim);
+    let mut centre = vec![0.0f32; dim];
+    for i in 0..n {
+        if i % 5 == 0 {
+            centre.iter_mut().for_each(|c| *c = normal());
+            unit(&mut centre);
+        }
+        let mut v: Vec<f32> = centre
+            .iter()
+            .map(|c| c + noise * normal() / (dim as f32).sqrt())
+            .collect();
+        unit(&mut v);
+        out.extend(v);
+    }
+    out
+}
+
+/// Times exact and HNSW search of `queries` queries (views of the indexed
+/// clusters not in the index) over `n` clustered descriptors.
+pub fn bench_knn(
+    n: usize,
+    queries: usize,
+    k: usize,
+    p: &crate::ann::AnnParams,
+) -> Result<KnnBench> {
+    let dim = EMBED_DIM as usize;
+    if queries * 5 > n {
+        anyhow::bail!("--queries must be at most n / 5");
+    }
+    let all = clustered(n, dim, 1.0, 7);
+    // The first view of each of the first `queries` clusters queries; the
+    // index holds every other descriptor (so each query has its cluster's
+    // four other views there).
+    let is_query = |i: usize| i % 5 == 0 && i / 5 < queries;
+    let qs: Vec<Query> = (0..queries)
+        .map(|c| Query {
+            name: format!("q{c}"),
+            global: all[c * 5 * dim..(c * 5 + 1) * dim].to_vec(),
+            local: None,
+            in_index: None,
+        })
+        .collect();
+    let global: Vec<f32> = (0..n)
+        .filter(|&i| !is_query(i))
+        .flat_map(|i| all[i * dim..(i + 1) * dim].iter().copied())
+        .collect();
+    let n = n - queries;
+    let records = (0..n)
+        .map(|i| ManifestRecord {
+            path: format!("synthetic/{i:07}.jpg"),
+            instance: format!("i{}", i / 5),
+            category: "synthetic".into(),
+            split: "index".into(),
+            mask: None,
+            camera: None,
+        })
+        .collect();
+    let info = IndexInfo {
+        format: INDEX_FORMAT.into(),
+        model: "synthetic".into(),
+        model_hash: "synthetic".into(),
+        image_size: 224,
+        grid: 7,
+        dim,
+        local: false,
+        root: "/".into(),
+        segments: Vec::new(),
+    };
+    let mut index = Index::from_parts(info, records, global, None)?;
+    let opt = SearchOptions { k, rerank_k: 0 };
+    let t0 = Instant::now();
+    let exact = search(&index, &qs, None, &opt)?;
+    let exact_ms = t0.elapsed().as_secs_f64() * 1e3 / queries as f64;
+    let t0 = Instant::now();
+    index.build_ann(p);
+    let build_s = t0.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    let approx: Vec<Vec<crate::search::Hit>> = qs
+        .iter()
+        .map(|q| search(&index, std::slice::from_ref(q), None, &opt).map(|mut r| r.remove(0)))
+        .collect::<Result<_>>()?;
+    let ann_ms = t0.elapsed().as_secs_f64() * 1e3 / queries as f64;
+    let recall = exact
+        .iter()
+        .zip(&approx)
+        .map(|(e, a)| {
+            let want: std::collections::HashSet<usize> = e.iter().map(|h| h.index).collect();
+            a.iter().filter(|h| want.contains(&h.index)).count() as f64 / e.len().max(1) as f64
+        })
+        .sum::<f64>()
+        / queries as f64;
+    Ok(KnnBench {
+        n,
+        dim,
+        queries,
+        k,
+        ef_construction: p.ef_construction,
+        ef_search: p.ef_search,
+        threads: rayon::current_num_threads(),
+        exact_ms,
+        build_s,
+        ann_ms,
+        recall,
+    })
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn knn_bench_recall_is_high_on_a_small_index() {
+        let p = crate::ann::AnnParams {
+            ef_construction: 100,
+            ef_search: 100,
+            seed: 0,
+        };
+        let b = super::bench_knn(2000, 20, 10, &p).unwrap();
+        assert!(b.recall > 0.9 && b.recall <= 1.0, "{}", b.recall);
+    }
+
     #[test]
     fn bench_runs_on_a_small_index() {
         let b = super::bench_search(40, 2, 5, 3, 0).unwrap();

@@ -477,6 +477,9 @@ pub struct Index {
     /// `[n, s², 128]` f32 on the CPU, where the model has a local head.
     pub local: Option<Tensor>,
     by_path: HashMap<String, usize>,
+    /// The HNSW graph of the global descriptors, once [`Index::build_ann`]
+    /// made it: search then takes its candidates from the graph.
+    pub(crate) ann: Option<crate::ann::Ann>,
 }
 
 impl Index {
@@ -535,6 +538,7 @@ impl Index {
             global,
             local,
             by_path,
+            ann: None,
         })
     }
 
@@ -569,7 +573,14 @@ impl Index {
             global,
             local,
             by_path,
+            ann: None,
         })
+    }
+
+    /// Builds the HNSW graph of the global descriptors (seconds per 100k
+    /// images); [`crate::search`] then searches it instead of scanning.
+    pub fn build_ann(&mut self, p: &crate::ann::AnnParams) {
+        self.ann = Some(crate::ann::Ann::build(&self.global, self.info.dim, p));
     }
 
     /// Images in the index.

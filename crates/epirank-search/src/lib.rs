@@ -8,6 +8,7 @@
 //! epirank search --index INDEX --query photo.jpg --rerank models/rrt-fused-synth1000.safetensors --out results.jsonl
 //! ```
 
+pub mod ann;
 pub mod bench;
 pub mod index;
 pub mod report;

@@ -1,6 +1,9 @@
 //! Exact search over an index, with the RRT rescoring each query's global
 //! top-K (paper Sec. 5.1).
 //!
+//! With an approximate index ([`Index::build_ann`]) the candidates come
+//! from its HNSW graph and are then scored exactly as below.
+//!
 //! Global similarities are the cosine of the L2-normalised descriptors,
 //! computed with exactly the arithmetic of `epirank eval --store`
 //! (`epirank_retrieval::kernel`), and ranked by the crate-wide tie rule
@@ -201,15 +204,49 @@ pub fn search(
             }
             q.extend_from_slice(&query.global);
         }
-        let sims = similarity_matrix(&q, &index.global, dim)?;
+        // Exact: one blocked scan of the whole index for the block.
+        let sims = match &index.ann {
+            None => similarity_matrix(&q, &index.global, dim)?,
+            Some(_) => Vec::new(),
+        };
         for (b, query) in block.iter().enumerate() {
-            let row = &sims[b * n..(b + 1) * n];
-            let top = top_n(row, depth, query.in_index)?;
+            let (top, global): (Vec<u32>, Vec<f32>) = match &index.ann {
+                None => {
+                    let row = &sims[b * n..(b + 1) * n];
+                    let top = top_n(row, depth, query.in_index)?;
+                    let g = top.iter().map(|&j| row[j as usize]).collect();
+                    (top, g)
+                }
+                Some(ann) => {
+                    if depth > ann.ef_search() {
+                        bail!(
+                            "the approximate index returns at most {} candidates (--ef): fewer than the {depth} asked for",
+                            ann.ef_search()
+                        );
+                    }
+                    // The graph's candidates, rescored exactly.
+                    let mut scored: Vec<(u32, f32)> = ann
+                        .candidates(&query.global, query.in_index)
+                        .into_iter()
+                        .map(|j| {
+                            let r = j as usize * dim..(j as usize + 1) * dim;
+                            (j, epirank_retrieval::dot(&query.global, &index.global[r]))
+                        })
+                        .collect();
+                    if let Some(i) = scored.iter().position(|s| !s.1.is_finite()) {
+                        bail!("global similarity {i} is not finite: the index or the query is damaged");
+                    }
+                    scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+                    scored.truncate(depth);
+                    scored.into_iter().unzip()
+                }
+            };
             let mut hits: Vec<Hit> = top
                 .iter()
-                .map(|&j| Hit {
+                .zip(&global)
+                .map(|(&j, &g)| Hit {
                     index: j as usize,
-                    global: row[j as usize],
+                    global: g,
                     rerank: None,
                 })
                 .collect();

@@ -16,6 +16,26 @@ pub struct BenchArgs {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Exact against approximate (HNSW) global top-K over N clustered synthetic descriptors: speed and recall.
+    Knn {
+        /// Descriptors (the index holds N minus the queries).
+        #[arg(long, default_value_t = 100_000)]
+        n: usize,
+        /// Queries (each one view of a cluster of 5 whose other views are indexed).
+        #[arg(long, default_value_t = 200)]
+        queries: usize,
+        #[arg(long, default_value_t = 100)]
+        k: usize,
+        /// HNSW candidates while building.
+        #[arg(long, default_value_t = 200)]
+        ef_construction: usize,
+        /// HNSW candidates while searching.
+        #[arg(long, default_value_t = 200)]
+        ef: usize,
+        /// One JSON line instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// One query against a synthetic in-memory index of N images: global top-K, and with the RRT reranking the top K.
     Search {
         /// Images in the index.
@@ -57,6 +77,35 @@ enum BenchCommand {
 
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.command {
+        BenchCommand::Knn {
+            n,
+            queries,
+            k,
+            ef_construction,
+            ef,
+            json,
+        } => {
+            if queries == 0 || k == 0 || ef < k {
+                anyhow::bail!("--queries and --k must be at least 1, and --ef at least --k");
+            }
+            let p = epirank_search::ann::AnnParams {
+                ef_construction,
+                ef_search: ef,
+                seed: 0,
+            };
+            let b = epirank_search::bench::bench_knn(n, queries, k, &p)?;
+            if json {
+                let mut v = serde_json::to_value(&b)?;
+                v["bench"] = serde_json::json!("knn");
+                emit(&format!("{v}\n"));
+            } else {
+                emit(&format!(
+                    "knn: {} descriptors × {}, top {}, {} threads: exact {:.2} ms/query; HNSW (efC {}, ef {}) built in {:.1} s, {:.2} ms/query, recall@{} {:.4}\n",
+                    b.n, b.dim, b.k, b.threads, b.exact_ms, b.ef_construction, b.ef_search, b.build_s, b.ann_ms, b.k, b.recall
+                ));
+            }
+            Ok(())
+        }
         BenchCommand::Search {
             n,
             queries,

@@ -66,6 +66,13 @@ pub struct SearchArgs {
     /// Results file (JSONL).
     #[arg(long)]
     out: PathBuf,
+    /// Search an HNSW graph of the index's global descriptors instead of
+    /// scanning them all (built in memory first: seconds per 100k images).
+    #[arg(long)]
+    approximate: bool,
+    /// HNSW candidates per query with --approximate (at least --k).
+    #[arg(long, default_value_t = 200, requires = "approximate")]
+    ef: usize,
     /// Also write a self-contained HTML report: top results before and after
     /// reranking, and the attention figures of a few pairs.
     #[arg(long)]
@@ -96,7 +103,20 @@ pub fn run(a: SearchArgs) -> Result<()> {
         }
     }
     let device = a.device.resolve()?;
-    let index = Index::open(&a.index)?;
+    let mut index = Index::open(&a.index)?;
+    if a.approximate {
+        let t = Instant::now();
+        index.build_ann(&epirank_search::ann::AnnParams {
+            ef_construction: a.ef.max(100),
+            ef_search: a.ef,
+            seed: 0,
+        });
+        emit(&format!(
+            "built the HNSW graph of {} images in {:.1} s\n",
+            index.len(),
+            t.elapsed().as_secs_f64()
+        ));
+    }
     // The reranker must be the index's model: the index's local tokens
     // come from its local head.
     let reranker = match &a.rerank {
