@@ -444,6 +444,54 @@ fn index_a_folder_append_and_refusals() {
     // the appended one: five segments.
     let segs = json(&ix.join("index.json"))["segments"].clone();
     assert_eq!(segs.as_array().unwrap().len(), 5, "{segs}");
+    // A query of another size (and aspect) is resized like any image.
+    let odd = d.join("odd.png");
+    image::open(&imgs[0])
+        .unwrap()
+        .resize_exact(100, 70, image::imageops::FilterType::Triangle)
+        .save(&odd)
+        .unwrap();
+    let res2 = d.join("odd.jsonl");
+    ok(&[
+        "search",
+        "--index",
+        s(&ix),
+        "--query",
+        s(&odd),
+        "--k",
+        "3",
+        "--out",
+        s(&res2),
+    ]);
+    assert_eq!(lines(&res2)[0]["ranked"].as_array().unwrap().len(), 3);
+    // An index with nothing committed (what a kill before the first
+    // segment leaves) is empty, and search says so.
+    let empty_ix = d.join("empty-ix");
+    std::fs::create_dir_all(&empty_ix).unwrap();
+    let mut info = json(&ix.join("index.json"));
+    info["segments"] = serde_json::json!([]);
+    std::fs::write(empty_ix.join("index.json"), info.to_string()).unwrap();
+    let err = fails(&[
+        "search",
+        "--index",
+        s(&empty_ix),
+        "--query",
+        s(&odd),
+        "--out",
+        s(&d.join("e.jsonl")),
+    ]);
+    assert!(err.contains("is empty"), "{err}");
+    // A folder that is not an index is refused as such.
+    let err = fails(&[
+        "search",
+        "--index",
+        s(&synth),
+        "--query",
+        s(&odd),
+        "--out",
+        s(&d.join("e.jsonl")),
+    ]);
+    assert!(err.contains("not an epirank index"), "{err}");
     // The pretrained backbone has no local head: no reranking.
     let err = fails(&[
         "search",
