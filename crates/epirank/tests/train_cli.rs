@@ -224,11 +224,12 @@ fn train_resume_and_table1() {
         assert_eq!(&json(&path), r);
     }
     // rrt-fused-epi reuses rrt-epi's runs: its folder trains nothing.
-    let own: Vec<_> = std::fs::read_dir(t1.join("full/seed-0/rrt-fused-epi"))
+    let mut own: Vec<_> = std::fs::read_dir(t1.join("full/seed-0/rrt-fused-epi"))
         .unwrap()
         .map(|e| e.unwrap().file_name())
         .collect();
-    assert_eq!(own, ["metrics.json"]);
+    own.sort();
+    assert_eq!(own, ["metrics.json", "ranks.json"]);
     let table = std::fs::read_to_string(t1.join("table1.md")).unwrap();
     for label in [
         "Epipolar Loss",
