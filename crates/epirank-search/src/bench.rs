@@ -34,6 +34,39 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// An in-memory index of `global` (`[n, dim]`) and optional `local`
+/// tokens, its records named `synthetic/NNNNNNN.jpg` in clusters of 5.
+fn synthetic_index(
+    global: Vec<f32>,
+    dim: usize,
+    local: Option<Tensor>,
+    grid: u32,
+    model: &str,
+) -> Result<Index> {
+    let records = (0..global.len() / dim)
+        .map(|i| ManifestRecord {
+            path: format!("synthetic/{i:07}.jpg"),
+            instance: format!("i{}", i / 5),
+            category: "synthetic".into(),
+            split: "index".into(),
+            mask: None,
+            camera: None,
+        })
+        .collect();
+    let info = IndexInfo {
+        format: INDEX_FORMAT.into(),
+        model: model.into(),
+        model_hash: model.into(),
+        image_size: 224,
+        grid,
+        dim,
+        local: local.is_some(),
+        root: "/".into(),
+        segments: Vec::new(),
+    };
+    Index::from_parts(info, records, global, local)
+}
+
 /// Times `queries` single-query searches of a synthetic `n`-image index.
 pub fn bench_search(
     n: usize,
@@ -49,32 +82,12 @@ pub fn bench_search(
     let unit = |t: Tensor| &t / t.norm_scalaropt_dim(2.0, [1i64].as_slice(), true);
     let global = unit(Tensor::randn([n as i64, d], (Kind::Float, Device::Cpu)));
     let local = Tensor::randn([n as i64, s * s, d], (Kind::Float, Device::Cpu));
-    let records = (0..n)
-        .map(|i| ManifestRecord {
-            path: format!("synthetic/{i:07}.jpg"),
-            instance: format!("i{}", i / 5),
-            category: "synthetic".into(),
-            split: "index".into(),
-            mask: None,
-            camera: None,
-        })
-        .collect();
-    let info = IndexInfo {
-        format: INDEX_FORMAT.into(),
-        model: "random".into(),
-        model_hash: "random".into(),
-        image_size: model.config.image_size,
-        grid: s as u32,
-        dim: d as usize,
-        local: true,
-        root: "/".into(),
-        segments: Vec::new(),
-    };
-    let index = Index::from_parts(
-        info,
-        records,
+    let index = synthetic_index(
         Vec::<f32>::try_from(global.flatten(0, -1))?,
+        d as usize,
         Some(local),
+        s as u32,
+        "random",
     )?;
     let qs: Vec<Query> = (0..queries)
         .map(|_| -> Result<Query> {
@@ -194,28 +207,7 @@ pub fn bench_knn(
         .flat_map(|i| all[i * dim..(i + 1) * dim].iter().copied())
         .collect();
     let n = n - queries;
-    let records = (0..n)
-        .map(|i| ManifestRecord {
-            path: format!("synthetic/{i:07}.jpg"),
-            instance: format!("i{}", i / 5),
-            category: "synthetic".into(),
-            split: "index".into(),
-            mask: None,
-            camera: None,
-        })
-        .collect();
-    let info = IndexInfo {
-        format: INDEX_FORMAT.into(),
-        model: "synthetic".into(),
-        model_hash: "synthetic".into(),
-        image_size: 224,
-        grid: 7,
-        dim,
-        local: false,
-        root: "/".into(),
-        segments: Vec::new(),
-    };
-    let mut index = Index::from_parts(info, records, global, None)?;
+    let mut index = synthetic_index(global, dim, None, 7, "synthetic")?;
     let opt = SearchOptions { k, rerank_k: 0 };
     let t0 = Instant::now();
     let exact = search(&index, &qs, None, &opt)?;
