@@ -8,7 +8,10 @@
 #    cache directory ($EPIRANK_CACHE, default ~/.cache/epirank);
 #  - scikit-image, whose wheel ships the real photos used by the backbone test;
 #  - Debian's headless-capable `chromium`, in which a test opens the search
-#    report (apt-get, when missing).
+#    report (apt-get, when missing);
+#  - Debian's OpenCV (libopencv-dev, 4.6) with clang and libclang-dev, which
+#    the `opencv` crate's build needs for the image-only F estimator
+#    (SIFT + MAGSAC++; apt-get, when missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -61,14 +64,19 @@ if [ ! -s "$CACHE/efficientnet_lite0.safetensors" ]; then
   .venv/bin/python scripts/convert_lite0.py --out "$CACHE/efficientnet_lite0.safetensors"
 fi
 
-if ! need chromium; then
+APT_NEEDED=()
+need chromium || APT_NEEDED+=(chromium)
+for pkg in libopencv-dev clang libclang-dev; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || APT_NEEDED+=("$pkg")
+done
+if [ "${#APT_NEEDED[@]}" -gt 0 ]; then
   if need apt-get; then
-    echo "setup: installing Debian's chromium (the report test opens the HTML report in it)"
+    echo "setup: installing Debian packages ${APT_NEEDED[*]} (the report test opens the HTML report in chromium; the F estimator builds against OpenCV through clang)"
     SUDO=$([ "$(id -u)" = 0 ] && echo "" || echo sudo)
     $SUDO apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends chromium >/dev/null
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${APT_NEEDED[@]}" >/dev/null
   else
-    echo "error: chromium is missing and apt-get is not available to install it; install Chromium so that \`chromium\` is on PATH." >&2
+    echo "error: missing ${APT_NEEDED[*]} and apt-get is not available to install them; install Chromium (\`chromium\` on PATH), OpenCV 4 development files, clang and libclang." >&2
     exit 1
   fi
 fi

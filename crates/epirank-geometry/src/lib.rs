@@ -12,7 +12,9 @@
 //! - [`epipolar`]: epipolar lines, point–line and Sampson distances;
 //! - [`guide`]: the `s² × s²` epipolar guides `G12`, `G21`;
 //! - [`plane`]: epipolar-plane angles and random fundamental matrices;
-//! - [`json`]: the camera JSON schema of manifests and `pair.json`.
+//! - [`json`]: the camera JSON schema of manifests and `pair.json`;
+//! - `estimate` (cargo feature `estimate`, on by default): `F` from the
+//!   images alone — SIFT, ratio + mutual matching, MAGSAC++ through OpenCV.
 //!
 //! Try it: `cargo run -p epirank -- geometry guide --cameras examples/pair.json --grid 7`.
 //!
@@ -25,6 +27,8 @@ pub mod camera;
 pub mod co3d;
 pub mod epipolar;
 pub mod error;
+#[cfg(feature = "estimate")]
+pub mod estimate;
 pub mod fundamental;
 pub mod guide;
 pub mod json;
