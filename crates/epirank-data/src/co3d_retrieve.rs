@@ -214,7 +214,7 @@ pub fn select_views(frames: &[(u32, f64)]) -> std::result::Result<Vec<SelectedFr
     Ok(out)
 }
 
-fn camera_of(root: &Path, category: &str, f: &FrameAnnotation) -> Result<Camera> {
+pub(crate) fn camera_of(root: &Path, category: &str, f: &FrameAnnotation) -> Result<Camera> {
     let [h, w] = f.image.size;
     f.viewpoint
         .to_camera(h, w)

@@ -11,7 +11,9 @@
 //! - the image [`pipeline`]: decoding, the test-time and training (random
 //!   resized crop + flip) transforms, each returning the pixel map it
 //!   applied so that `K` and `F` follow, masking, a parallel loader;
-//!   [`pairs`]: guides of augmented training pairs.
+//!   [`pairs`]: guides of augmented training pairs;
+//! - [`pseudo`]: pseudo ground-truth `F` from the images alone (SIFT +
+//!   MAGSAC++) for every pair of views of an instance.
 //!
 //! Data comes from disk (CO3Dv2, SOP lists, image folders, or `synth`);
 //! cameras go through `epirank-geometry`. Manifests and decoded images go on
@@ -26,6 +28,7 @@ pub mod manifest;
 pub mod pairs;
 pub mod pipeline;
 pub mod ply;
+pub mod pseudo;
 pub mod sop;
 pub mod synth;
 

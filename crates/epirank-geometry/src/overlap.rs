@@ -21,7 +21,7 @@ pub const VISIBILITY_GRID: usize = 32;
 pub const VISIBILITY_TOLERANCE: f64 = 0.05;
 
 /// The diagonal of the axis-aligned bounding box of `points`.
-fn diameter(points: &[Point3<f64>]) -> f64 {
+pub fn diameter(points: &[Point3<f64>]) -> f64 {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in points {

@@ -138,7 +138,7 @@ fn grid_image(rows: &[f32], s: usize, cell: u32) -> RgbImage {
 }
 
 /// Draws the line `a x + b y + c = 0` over `img`.
-fn draw_line(img: &mut RgbImage, l: [f64; 3], colour: Rgb<u8>) {
+pub fn draw_line(img: &mut RgbImage, l: [f64; 3], colour: Rgb<u8>) {
     let (w, h) = (img.width() as i64, img.height() as i64);
     let [a, b, c] = l;
     let mut put = |x: i64, y: i64| {

@@ -71,6 +71,22 @@ enum DatasetCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Pseudo ground-truth F (SIFT + MAGSAC++, the images alone) for every ordered pair of views
+    /// of each instance of a manifest: the Epipolar Loss's geometry without camera poses
+    /// (`train rerank --pseudo-geometry`). Parallel and resumable.
+    PseudoGeometry {
+        /// Manifest whose instances' view pairs to estimate (e.g. a dataset's train.jsonl).
+        #[arg(long)]
+        manifest: PathBuf,
+        /// Output JSON (written when complete; progress is kept in <out>.partial.jsonl).
+        #[arg(long)]
+        out: PathBuf,
+        /// Worker threads (default: all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        #[command(flatten)]
+        opts: crate::cmd::geometry::EstimateOpts,
+    },
 }
 
 fn print_counts(name: &str, c: &epirank_data::manifest::SplitCounts) {
@@ -82,6 +98,58 @@ fn print_counts(name: &str, c: &epirank_data::manifest::SplitCounts) {
 
 pub fn run(args: DatasetArgs) -> Result<()> {
     match args.command {
+        DatasetCommand::PseudoGeometry {
+            manifest,
+            out,
+            threads,
+            opts,
+        } => {
+            let m = epirank_data::manifest::Manifest::read(&manifest, None)?;
+            let bar = ProgressBar::new(0).with_style(
+                ProgressStyle::with_template(
+                    "pseudo-geometry [{bar:30}] {pos}/{len} pairs {per_sec} eta {eta}",
+                )
+                .expect("valid template"),
+            );
+            let t = std::time::Instant::now();
+            let pg = epirank_data::pseudo::build_pseudo_geometry(
+                &m,
+                &opts.config(),
+                &out,
+                threads,
+                &mut |done, total| {
+                    bar.set_length(total as u64);
+                    bar.set_position(done as u64);
+                },
+            )?;
+            bar.finish_and_clear();
+            let s = &pg.summary;
+            emit(&format!(
+                "pseudo-geometry: {} ordered pairs of {} images ({} instances); {} reliable ({:.1} %)\n",
+                s.pairs,
+                s.images,
+                s.instances,
+                s.reliable,
+                100.0 * s.reliable_fraction()
+            ));
+            emit(&format!(
+                "  {:.1} ms per pair on one core ({:.1} s of work, {:.1} s wall this run)\n",
+                s.ms_per_pair,
+                s.seconds,
+                t.elapsed().as_secs_f64()
+            ));
+            if let Some(g) = epirank_data::pseudo::guide_agreement(&pg, &m, 7, 0) {
+                emit(&format!(
+                    "  against the manifest's cameras: reliable pairs' 7×7 guides overlap the true ones with mean IoU {:.2} ({:.0} % of {} pairs ≥ 0.5; a random rank-2 F: {:.2})\n",
+                    g.mean_iou,
+                    100.0 * g.good_fraction,
+                    g.pairs,
+                    g.chance_iou
+                ));
+            }
+            emit(&format!("wrote {}\n", out.display()));
+            Ok(())
+        }
         DatasetCommand::Co3dRetrieve {
             co3d_root,
             out,
