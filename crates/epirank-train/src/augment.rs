@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use epirank_data::manifest::Manifest;
 use epirank_data::pipeline::{train_plan, Loader, OnError};
-use epirank_geometry::Camera;
+use epirank_geometry::{Camera, ImageTransform};
 use epirank_model::model::RetrievalModel;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -113,14 +113,28 @@ pub fn aug_cache_dir(
     ))
 }
 
+/// The pixel map of view `v` of image `i` (original `w × h` pixels to the
+/// `size × size` network input): what its camera, or its pseudo-geometry,
+/// follows.
+pub fn view_transform(
+    seed: u64,
+    v: usize,
+    i: usize,
+    w: u32,
+    h: u32,
+    size: u32,
+) -> Result<ImageTransform> {
+    let mut rng = ChaCha8Rng::seed_from_u64(view_seed(seed, v, i));
+    Ok(train_plan(&mut rng, w, h, size).transform()?)
+}
+
 /// The network-input camera of view `v` of record `i` (module docs).
 fn view_camera(m: &Manifest, i: usize, seed: u64, v: usize, size: u32) -> Result<Option<Camera>> {
     let Some(cam) = &m.records[i].camera else {
         return Ok(None);
     };
-    let mut rng = ChaCha8Rng::seed_from_u64(view_seed(seed, v, i));
-    let plan = train_plan(&mut rng, cam.width, cam.height, size);
-    Ok(Some(plan.transform()?.apply_to_camera(cam)?))
+    let t = view_transform(seed, v, i, cam.width, cam.height, size)?;
+    Ok(Some(t.apply_to_camera(cam)?))
 }
 
 /// Opens (building what is missing) the augmentation cache of `manifest`

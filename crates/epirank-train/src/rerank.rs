@@ -12,10 +12,11 @@
 
 use anyhow::{bail, Context, Result};
 use epirank_data::manifest::Manifest;
-use epirank_data::pipeline::{load_sample, Normalization};
+use epirank_data::pipeline::{load_sample, test_plan, Normalization};
+use epirank_data::pseudo::PseudoLookup;
 use epirank_geometry::{
-    epipolar_guides, epipolar_plane_angles, fundamental, random_fundamental, random_pixel, Camera,
-    GuideRule,
+    epipolar_guides, epipolar_plane_angles, fundamental, random_fundamental, random_pixel,
+    transform_fundamental, Camera, GuideRule, ImageTransform,
 };
 use epirank_model::loss::{epipolar_loss, match_loss, max_epipolar_loss, smoothed_match_loss};
 use epirank_model::model::RetrievalModel;
@@ -92,6 +93,12 @@ pub struct RerankConfig {
     /// or one of these. 0: the test-time view only.
     #[serde(default)]
     pub aug_views: usize,
+    /// Pseudo ground-truth geometry (`epirank dataset pseudo-geometry` of the
+    /// training manifest): the Epipolar Loss takes each positive pair's `F`
+    /// from it, through both images' transforms, instead of from cameras;
+    /// pairs it does not hold as reliable get no epipolar term (issue #11).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pseudo_geometry: Option<std::path::PathBuf>,
 }
 
 /// Name of the fused selection among a run's alternative models.
@@ -127,6 +134,31 @@ pub struct ImageSource<'a> {
     pub size: u32,
 }
 
+/// Refuses a configuration this training split cannot run (label
+/// smoothing out of range; the Epipolar Loss or EPE without the geometry
+/// they need), before anything is written.
+pub fn check_config(cfg: &RerankConfig, cache: &FeatureCache) -> Result<()> {
+    if !(0.0..1.0).contains(&cfg.label_smoothing) {
+        bail!(
+            "label smoothing must be in [0, 1), got {}",
+            cfg.label_smoothing
+        );
+    }
+    if cfg.pseudo_geometry.is_some() && cfg.epe {
+        bail!("the EPE takes its geometry from cameras; pseudo-geometry trains the Epipolar Loss only");
+    }
+    if cfg.pseudo_geometry.is_some() && cfg.epi == EpiLoss::None {
+        bail!("pseudo-geometry is for the Epipolar Loss: also choose --epi epi or --epi max-epi");
+    }
+    if cfg.pseudo_geometry.is_none()
+        && (cfg.epe || cfg.epi != EpiLoss::None)
+        && cache.cameras.iter().all(Option::is_none)
+    {
+        bail!("the epipolar loss and EPE need cameras; this dataset has none (for the Epipolar Loss, estimate pseudo-geometry with `epirank dataset pseudo-geometry` and pass --pseudo-geometry)");
+    }
+    Ok(())
+}
+
 /// The RRT stage: triplets of an anchor, a positive (another view) and a
 /// hard negative (another instance from the anchor's global top-K), BCE on
 /// the match logit, plus λ·(L_EPI or L_MaxEPI) on the positive pairs.
@@ -141,6 +173,83 @@ pub struct RerankTask<'a> {
     /// The test-time maps followed by the augmented views (view-major) and
     /// their cameras; `None`: the test-time maps only.
     views: Option<ViewBank>,
+    /// Pseudo ground-truth `F`s in place of cameras for the epipolar term.
+    pseudo: Option<PseudoSource>,
+}
+
+/// Pseudo-geometry of the training images (module docs of
+/// [`epirank_data::pseudo`]): each image's manifest path and original size,
+/// so a pair's `F` is looked up and carried through both transforms,
+/// `F' = A₂⁻ᵀ F A₁⁻¹`.
+pub struct PseudoSource {
+    pub lookup: PseudoLookup,
+    /// Manifest path of training image `i`.
+    pub paths: Vec<String>,
+    /// Network input side.
+    pub size: u32,
+    /// Seed of the augmentation cache's views ([`crate::augment::AUG_SEED`]).
+    pub aug_seed: u64,
+}
+
+impl PseudoSource {
+    /// The pseudo-geometry of `manifest`'s images (the training manifest);
+    /// refuses an artefact made from another manifest or missing an image.
+    pub fn new(
+        lookup: PseudoLookup,
+        manifest: &Manifest,
+        size: u32,
+        aug_seed: u64,
+    ) -> Result<Self> {
+        if !lookup.covers(manifest) {
+            bail!(
+                "the pseudo-geometry was made from another manifest (hash {}), not {} (hash {}); run `epirank dataset pseudo-geometry --manifest` on this dataset's train.jsonl",
+                &lookup.manifest_hash[..12.min(lookup.manifest_hash.len())],
+                manifest.source.display(),
+                &manifest.hash[..12.min(manifest.hash.len())]
+            );
+        }
+        let paths: Vec<String> = manifest.records.iter().map(|r| r.path.clone()).collect();
+        if let Some(p) = paths.iter().find(|p| lookup.size(p).is_none()) {
+            bail!("the pseudo-geometry holds no entry for training image {p}; rebuild it from this manifest");
+        }
+        Ok(Self {
+            lookup,
+            paths,
+            size,
+            aug_seed,
+        })
+    }
+
+    /// Transform of training image `i` as seen in bank view `view` (0: the
+    /// test-time view; `v ≥ 1`: augmentation view `v − 1`).
+    fn transform(&self, i: usize, view: usize) -> Result<ImageTransform> {
+        let (w, h) = self.lookup.size(&self.paths[i]).expect("checked in new");
+        if view == 0 {
+            Ok(test_plan(w, h, self.size).transform()?)
+        } else {
+            crate::augment::view_transform(self.aug_seed, view - 1, i, w, h, self.size)
+        }
+    }
+
+    /// Guides of the ordered pair (image `a` under `ta`, image `b` under
+    /// `tb`), when the artefact holds a reliable `F` for it.
+    fn guides(
+        &self,
+        (a, ta): (usize, &ImageTransform),
+        (b, tb): (usize, &ImageTransform),
+        s: usize,
+        rule: GuideRule,
+    ) -> Option<(Vec<f32>, Vec<f32>)> {
+        let f = self.lookup.reliable_f(&self.paths[a], &self.paths[b])?;
+        let f = transform_fundamental(f, ta, tb).ok()?;
+        guides_of_f(
+            &f,
+            (ta.out_width, ta.out_height),
+            (tb.out_width, tb.out_height),
+            s,
+            rule,
+        )
+    }
 }
 
 /// The frozen stage's views of every training image: view 0 is the cache's
@@ -184,15 +293,7 @@ impl<'a> RerankTask<'a> {
         if (cfg.stage == Stage::Finetune) != images.is_some() {
             bail!("the finetune stage needs the images, the frozen stage the cache only");
         }
-        if !(0.0..1.0).contains(&cfg.label_smoothing) {
-            bail!(
-                "label smoothing must be in [0, 1), got {}",
-                cfg.label_smoothing
-            );
-        }
-        if (cfg.epe || cfg.epi != EpiLoss::None) && cache.cameras.iter().all(Option::is_none) {
-            bail!("the epipolar loss and EPE need cameras; this dataset has none");
-        }
+        check_config(&cfg, cache)?;
         let n = cache.len();
         let instances = instances_of(&cache.labels);
         let g = global.to_device(Device::Cpu);
@@ -217,7 +318,22 @@ impl<'a> RerankTask<'a> {
             hard,
             val: None,
             views: None,
+            pseudo: None,
         })
+    }
+
+    /// Takes the epipolar term's geometry from pseudo ground truth
+    /// ([`PseudoSource`], built on this stage's training manifest).
+    pub fn with_pseudo_geometry(mut self, pseudo: PseudoSource) -> Result<Self> {
+        if pseudo.paths.len() != self.cache.len() {
+            bail!(
+                "pseudo-geometry for {} images, but the stage trains on {}",
+                pseudo.paths.len(),
+                self.cache.len()
+            );
+        }
+        self.pseudo = Some(pseudo);
+        Ok(self)
     }
 
     /// Draws each image of a step among its test-time view and the `V`
@@ -264,8 +380,13 @@ impl<'a> RerankTask<'a> {
     }
 
     /// Backbone maps `[3b, C, s, s]` of the batch's images (anchors,
-    /// positives, negatives) and their cameras as fed to the network.
-    fn maps(&self, model: &RetrievalModel, t: &[Triplet]) -> Result<(Tensor, Vec<Option<Camera>>)> {
+    /// positives, negatives), their cameras as fed to the network, and —
+    /// with pseudo-geometry — each one's image index and transform.
+    fn maps(
+        &self,
+        model: &RetrievalModel,
+        t: &[Triplet],
+    ) -> Result<(Tensor, Vec<Option<Camera>>, Refs)> {
         let order: Vec<(usize, u64)> = [0, 1, 2]
             .iter()
             .flat_map(|&r| {
@@ -280,16 +401,23 @@ impl<'a> RerankTask<'a> {
             (None, None) => {
                 let ix: Vec<usize> = order.iter().map(|o| o.0).collect();
                 let cams = ix.iter().map(|&i| self.cache.cameras[i].clone()).collect();
-                Ok((self.cache.maps.index_select(0, &index(&ix, device)), cams))
+                let refs = self.refs(ix.iter().map(|&i| (i, 0)))?;
+                Ok((
+                    self.cache.maps.index_select(0, &index(&ix, device)),
+                    cams,
+                    refs,
+                ))
             }
             (None, Some(bank)) => {
                 let n = self.cache.len();
-                let ix: Vec<usize> = order
+                let views: Vec<(usize, usize)> = order
                     .iter()
-                    .map(|&(i, seed)| (seed % bank.views as u64) as usize * n + i)
+                    .map(|&(i, seed)| (i, (seed % bank.views as u64) as usize))
                     .collect();
+                let ix: Vec<usize> = views.iter().map(|&(i, v)| v * n + i).collect();
                 let cams = ix.iter().map(|&j| bank.cameras[j].clone()).collect();
-                Ok((bank.maps.index_select(0, &index(&ix, device)), cams))
+                let refs = self.refs(views.into_iter())?;
+                Ok((bank.maps.index_select(0, &index(&ix, device)), cams, refs))
             }
             (Some(src), _) => {
                 use rayon::prelude::*;
@@ -303,7 +431,7 @@ impl<'a> RerankTask<'a> {
                             Some(c) => Some(s.transform.apply_to_camera(c)?),
                             None => None,
                         };
-                        Ok((s.pixels, cam))
+                        Ok((s.pixels, cam, (i, s.transform)))
                     })
                     .collect::<Result<Vec<_>>>()?;
                 let px: Vec<f32> = samples.iter().flat_map(|s| s.0.iter().copied()).collect();
@@ -314,8 +442,27 @@ impl<'a> RerankTask<'a> {
                 // Batch-norm statistics stay frozen (small batches); the
                 // weights train.
                 let maps = model.features(&x, false);
-                Ok((maps, samples.into_iter().map(|s| s.1).collect()))
+                let refs = if self.pseudo.is_some() {
+                    samples.iter().map(|s| Some(s.2.clone())).collect()
+                } else {
+                    vec![None; samples.len()]
+                };
+                Ok((maps, samples.into_iter().map(|s| s.1).collect(), refs))
             }
+        }
+    }
+}
+
+/// Per network input of a batch: its training image and transform (with
+/// pseudo-geometry; `None` otherwise).
+type Refs = Vec<Option<(usize, ImageTransform)>>;
+
+impl RerankTask<'_> {
+    /// [`Refs`] of `(image, bank view)`s.
+    fn refs(&self, it: impl Iterator<Item = (usize, usize)>) -> Result<Refs> {
+        match &self.pseudo {
+            None => Ok(it.map(|_| None).collect()),
+            Some(p) => it.map(|(i, v)| Ok(Some((i, p.transform(i, v)?)))).collect(),
         }
     }
 }
@@ -331,6 +478,9 @@ struct Pairs {
     cams_tgt: Vec<Option<Camera>>,
     /// Whether each pair shows one instance (the first b).
     matching: Vec<bool>,
+    /// Image and transform of the first and second image (pseudo-geometry).
+    refs_src: Refs,
+    refs_tgt: Refs,
 }
 
 impl RerankTask<'_> {
@@ -338,10 +488,13 @@ impl RerankTask<'_> {
     fn pairs(&self, model: &RetrievalModel, t: &[Triplet]) -> Result<Pairs> {
         let b = t.len();
         let bb = b as i64;
-        let (maps, cams) = self.maps(model, t)?;
+        let (maps, cams, refs) = self.maps(model, t)?;
         let tokens = model.remap_local.forward(&maps);
         let (cams_src, cams_tgt) = (0..2 * b)
             .map(|i| (cams[i % b].clone(), cams[b + i].clone()))
+            .unzip();
+        let (refs_src, refs_tgt) = (0..2 * b)
+            .map(|i| (refs[i % b].clone(), refs[b + i].clone()))
             .unzip();
         Ok(Pairs {
             src: tokens.narrow(0, 0, bb).repeat([2, 1, 1, 1]),
@@ -349,6 +502,8 @@ impl RerankTask<'_> {
             cams_src,
             cams_tgt,
             matching: (0..2 * b).map(|i| i < b).collect(),
+            refs_src,
+            refs_tgt,
         })
     }
 
@@ -362,11 +517,17 @@ impl RerankTask<'_> {
         let (mut g12, mut g21, mut valid) = (Vec::new(), Vec::new(), Vec::new());
         let empty = || std::iter::repeat_n(0f32, (s2 * s2) as usize);
         for i in 0..b {
-            match pairs.cams_src[i]
-                .as_ref()
-                .zip(pairs.cams_tgt[i].as_ref())
-                .and_then(|(c1, c2)| guides_of(c1, c2, s, self.cfg.guide))
-            {
+            let guides = match &self.pseudo {
+                Some(p) => pairs.refs_src[i]
+                    .as_ref()
+                    .zip(pairs.refs_tgt[i].as_ref())
+                    .and_then(|((a, ta), (b, tb))| p.guides((*a, ta), (*b, tb), s, self.cfg.guide)),
+                None => pairs.cams_src[i]
+                    .as_ref()
+                    .zip(pairs.cams_tgt[i].as_ref())
+                    .and_then(|(c1, c2)| guides_of(c1, c2, s, self.cfg.guide)),
+            };
+            match guides {
                 Some((x, y)) => {
                     g12.extend(x);
                     g21.extend(y);
@@ -497,7 +658,18 @@ pub(crate) fn guides_of(
     rule: GuideRule,
 ) -> Option<(Vec<f32>, Vec<f32>)> {
     let f = fundamental(c1, c2).ok()?;
-    let g = epipolar_guides(&f, (c1.width, c1.height), (c2.width, c2.height), s, rule).ok()?;
+    guides_of_f(&f, (c1.width, c1.height), (c2.width, c2.height), s, rule)
+}
+
+/// Guides `(G12, G21)` `[s², s²]` of `F` between images of the given sizes.
+fn guides_of_f(
+    f: &nalgebra::Matrix3<f64>,
+    size1: (u32, u32),
+    size2: (u32, u32),
+    s: usize,
+    rule: GuideRule,
+) -> Option<(Vec<f32>, Vec<f32>)> {
+    let g = epipolar_guides(f, size1, size2, s, rule).ok()?;
     Some((
         g.g12.iter().map(|&v| v as f32).collect(),
         g.g21.iter().map(|&v| v as f32).collect(),
@@ -721,7 +893,169 @@ mod tests {
             select: Selection::Reranked,
             label_smoothing: 0.0,
             aug_views: 0,
+            pseudo_geometry: None,
         }
+    }
+
+    /// Pseudo-geometry holding the *true* `F` of every ordered pair of the
+    /// toy cache's views (its cameras taken as the original 224² images):
+    /// the guides it gives must equal the cameras' guides, for the
+    /// test-time view and through every augmented view's crop and flip.
+    #[test]
+    fn pseudo_geometry_follows_each_view_like_the_cameras() {
+        use epirank_data::manifest::ManifestRecord;
+        use epirank_data::pseudo::{PseudoGeometry, PseudoImage, PseudoPair, PseudoSummary};
+        let _g = crate::TORCH_RNG.lock();
+        let cache = toy_cache();
+        let m = small_rrt();
+        let global = global_descriptors(&m, &cache);
+        let n = cache.len();
+        let size = m.config.image_size;
+        let orig: Vec<Camera> = cache.cameras.iter().map(|c| c.clone().unwrap()).collect();
+        let path = |i: usize| format!("img{i:02}.jpg");
+        let mut pairs = Vec::new();
+        for a in 0..n {
+            for b in 0..n {
+                if a != b && cache.labels[a] == cache.labels[b] {
+                    pairs.push(PseudoPair {
+                        image1: path(a),
+                        image2: path(b),
+                        f: Some(epirank_geometry::json::matrix3_to_json(
+                            &fundamental(&orig[a], &orig[b]).unwrap(),
+                        )),
+                        matches: 100,
+                        inliers: 90,
+                        reliable: true,
+                    });
+                }
+            }
+        }
+        let pg = PseudoGeometry {
+            format: epirank_data::pseudo::FORMAT.into(),
+            manifest: "train.jsonl".into(),
+            manifest_hash: "h".into(),
+            estimator: Default::default(),
+            images: (0..n)
+                .map(|i| PseudoImage {
+                    path: path(i),
+                    width: 224,
+                    height: 224,
+                    keypoints: 0,
+                })
+                .collect(),
+            pairs,
+            summary: PseudoSummary {
+                instances: 6,
+                images: n,
+                pairs: 0,
+                reliable: 0,
+                seconds: 0.0,
+                ms_per_pair: 0.0,
+            },
+        };
+        let manifest = Manifest {
+            source: "train.jsonl".into(),
+            root: ".".into(),
+            records: (0..n)
+                .map(|i| ManifestRecord {
+                    path: path(i),
+                    instance: format!("i{}", cache.labels[i]),
+                    category: "c".into(),
+                    split: "train".into(),
+                    mask: None,
+                    camera: None,
+                })
+                .collect(),
+            hash: "h:train".into(),
+        };
+        let lookup = PseudoLookup::new(&pg);
+        // Augmented views with cameras through the same transforms the
+        // augmentation cache uses.
+        let views = 2;
+        let aug = FeatureCache {
+            maps: Tensor::cat(&[&cache.maps, &cache.maps], 0),
+            labels: [cache.labels.clone(), cache.labels.clone()].concat(),
+            cameras: (0..views)
+                .flat_map(|v| {
+                    let orig = &orig;
+                    (0..n).map(move |i| {
+                        let t = crate::augment::view_transform(AUG, v, i, 224, 224, size).unwrap();
+                        Some(t.apply_to_camera(&orig[i]).unwrap())
+                    })
+                })
+                .collect(),
+            s: 7,
+        };
+        const AUG: u64 = crate::augment::AUG_SEED;
+        let with_cams = RerankTask::new(rerank_cfg(EpiLoss::Epi, false), &cache, &global, None)
+            .unwrap()
+            .with_views(&aug)
+            .unwrap();
+        let mut cfg = rerank_cfg(EpiLoss::Epi, false);
+        cfg.pseudo_geometry = Some("pg.json".into());
+        let with_pseudo = RerankTask::new(cfg, &cache, &global, None)
+            .unwrap()
+            .with_views(&aug)
+            .unwrap()
+            .with_pseudo_geometry(PseudoSource::new(lookup.clone(), &manifest, size, AUG).unwrap())
+            .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let t: Vec<Triplet> = (0..n).map(|a| with_cams.triplet(a, &mut rng)).collect();
+        let (pc, pp) = (
+            with_cams.pairs(&m, &t).unwrap(),
+            with_pseudo.pairs(&m, &t).unwrap(),
+        );
+        let (g12c, g21c, vc) = with_cams.guide_batch(&pc);
+        let (g12p, g21p, vp) = with_pseudo.guide_batch(&pp);
+        assert_eq!(vp.sum(tch::Kind::Float).double_value(&[]), n as f64);
+        assert!((&vc - &vp).abs().max().double_value(&[]) == 0.0);
+        let ones = g12c.sum(tch::Kind::Float).double_value(&[]);
+        assert!(ones > 0.0);
+        // F from cameras through the transforms and F transformed from the
+        // original pixels give the same guides.
+        for (c, p) in [(&g12c, &g12p), (&g21c, &g21p)] {
+            let diff = (c - p).abs().sum(tch::Kind::Float).double_value(&[]);
+            assert!(diff == 0.0, "{diff} of {ones} guide cells differ");
+        }
+        // The views were drawn: some inputs were augmented.
+        assert!(pp
+            .refs_src
+            .iter()
+            .flatten()
+            .any(|(_, t)| t.a != nalgebra::Matrix3::identity()));
+        // A pair the artefact does not hold as reliable gets no epipolar term.
+        let mut pg2 = pg.clone();
+        pg2.pairs.iter_mut().for_each(|p| p.reliable = false);
+        let mut cfg = rerank_cfg(EpiLoss::Epi, false);
+        cfg.pseudo_geometry = Some("pg.json".into());
+        let none = RerankTask::new(cfg.clone(), &cache, &global, None)
+            .unwrap()
+            .with_pseudo_geometry(
+                PseudoSource::new(PseudoLookup::new(&pg2), &manifest, size, AUG).unwrap(),
+            )
+            .unwrap();
+        let (_, _, v0) = none.guide_batch(&none.pairs(&m, &t).unwrap());
+        assert_eq!(v0.sum(tch::Kind::Float).double_value(&[]), 0.0);
+        // An artefact of another manifest, or without an image, is refused.
+        let mut other = manifest.clone();
+        other.hash = "g:train".into();
+        let e = PseudoSource::new(lookup.clone(), &other, size, AUG)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("another manifest"), "{e}");
+        let mut short = pg.clone();
+        short.images.pop();
+        let e = PseudoSource::new(PseudoLookup::new(&short), &manifest, size, AUG)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("img17.jpg"), "{e}");
+        // Pseudo-geometry without the Epipolar Loss, or with the EPE, is refused.
+        let mut c = cfg.clone();
+        c.epi = EpiLoss::None;
+        assert!(RerankTask::new(c, &cache, &global, None).is_err());
+        let mut c = cfg;
+        c.epe = true;
+        assert!(RerankTask::new(c, &cache, &global, None).is_err());
     }
 
     #[test]
@@ -776,7 +1110,7 @@ mod tests {
             .unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let t: Vec<Triplet> = (0..n as usize).map(|a| task.triplet(a, &mut rng)).collect();
-        let (maps, cams) = task.maps(&m, &t).unwrap();
+        let (maps, cams, _) = task.maps(&m, &t).unwrap();
         let mut seen = [0; 3];
         for (r, x) in t.iter().enumerate() {
             for (k, (i, seed)) in [

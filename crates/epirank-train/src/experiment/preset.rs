@@ -74,6 +74,7 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
         select: Selection::Reranked,
         label_smoothing: 0.0,
         aug_views: 0,
+        pseudo_geometry: None,
     }
 }
 

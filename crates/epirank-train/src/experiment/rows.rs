@@ -19,7 +19,8 @@ use crate::extract::lite0_weights;
 use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
 use crate::output::{emit, write_json};
 use crate::rerank::{
-    trainable, EpiLoss, ImageSource, RerankConfig, RerankTask, RerankVal, Selection, Stage, FUSED,
+    check_config, trainable, EpiLoss, ImageSource, PseudoSource, RerankConfig, RerankTask,
+    RerankVal, Selection, Stage, FUSED,
 };
 use crate::run::{fit, FitSpec, RunDir};
 use crate::split::MIN_INSTANCES_FOR_VAL;
@@ -228,6 +229,26 @@ pub fn rrt_model(
     label: &str,
     stop_after: Option<usize>,
 ) -> Result<(RetrievalModel, RunDir)> {
+    // Refuse what cannot run before the run folder is made.
+    check_config(cfg, &sd.train)?;
+    let pseudo = match &cfg.pseudo_geometry {
+        Some(path) => {
+            let pg = epirank_data::pseudo::read_pseudo_geometry(path)?;
+            let lookup = epirank_data::pseudo::PseudoLookup::new(&pg);
+            eprintln!(
+                "rerank: pseudo-geometry {}: {} of {} pairs reliable",
+                path.display(),
+                lookup.reliable,
+                lookup.pairs
+            );
+            // The input size is the model's, set once it is loaded.
+            Some(
+                PseudoSource::new(lookup, &sd.train_manifest, 0, AUG_SEED)
+                    .with_context(|| path.display().to_string())?,
+            )
+        }
+        None => None,
+    };
     let run = RunDir::open(
         dir,
         &json!({
@@ -280,6 +301,10 @@ pub fn rrt_model(
             &dir,
         )?;
         task = task.with_views(&aug)?;
+    }
+    if let (Some(mut src), false) = (pseudo, run.finished()) {
+        src.size = m.config.image_size;
+        task = task.with_pseudo_geometry(src)?;
     }
     let spec = FitSpec {
         epochs: cfg.epochs,

@@ -124,6 +124,11 @@ struct RerankArgs {
     /// Select the epoch on the fused validation ranking (global + w·logit, the rrt-fused row).
     #[arg(long)]
     select_fused: bool,
+    /// Take the Epipolar Loss's F from this pseudo-geometry (`epirank dataset pseudo-geometry`
+    /// of the training manifest) instead of from cameras; pairs it does not hold as reliable
+    /// get no epipolar term.
+    #[arg(long)]
+    pseudo_geometry: Option<PathBuf>,
 }
 
 /// Replaces `field` with the override when one was given.
@@ -153,6 +158,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
             set(&mut cfg.epochs, c.epochs);
             set(&mut cfg.label_smoothing, a.label_smoothing);
             set(&mut cfg.aug_views, a.aug_views);
+            if let Some(p) = &a.pseudo_geometry {
+                if !p.is_file() {
+                    anyhow::bail!(
+                        "{}: no such pseudo-geometry file; make it with `epirank dataset pseudo-geometry --manifest <train.jsonl> --out {}`",
+                        p.display(),
+                        p.display()
+                    );
+                }
+                cfg.pseudo_geometry = Some(p.clone());
+            }
             if a.select_fused {
                 cfg.select = epirank_train::rerank::Selection::Fused;
             }
