@@ -803,8 +803,10 @@ pub fn guide_agreement(
     };
     let (mut sum, mut chance, mut good, mut n) = (0.0, 0.0, 0usize, 0usize);
     for p in pg.pairs.iter().filter(|p| p.reliable) {
-        let (Some(&a), Some(&b)) = (by_path.get(p.image1.as_str()), by_path.get(p.image2.as_str()))
-        else {
+        let (Some(&a), Some(&b)) = (
+            by_path.get(p.image1.as_str()),
+            by_path.get(p.image2.as_str()),
+        ) else {
             continue;
         };
         let (Some(c1), Some(c2)) = (&manifest.records[a].camera, &manifest.records[b].camera)
@@ -909,7 +911,10 @@ mod tests {
         };
         let g = guide_agreement(&pg, &manifest, 7, 0).unwrap();
         assert_eq!(g.pairs, 2);
-        assert!((g.mean_iou - 1.0).abs() < 1e-12 && g.good_fraction == 1.0, "{g:?}");
+        assert!(
+            (g.mean_iou - 1.0).abs() < 1e-12 && g.good_fraction == 1.0,
+            "{g:?}"
+        );
         assert!(g.chance_iou < 0.6, "{g:?}");
         // The transpose (a wrong orientation) scores below the truth.
         pg.pairs = vec![pair(0, 2, f(0, 2).transpose(), true)];

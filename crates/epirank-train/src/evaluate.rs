@@ -19,7 +19,7 @@ use tch::nn::Module;
 use tch::{Device, Kind, Tensor};
 
 use crate::cache::{instances_of, FeatureCache};
-use crate::rerank::{epe_angles, epe_batch, guides_of};
+use crate::rerank::{epe_angles, epe_batch, epe_batch_of, guides_of};
 
 /// Each query's global ranking and the RRT's logits for its global top-k:
 /// everything the pure and the fused reranked rankings are made of.
@@ -122,6 +122,31 @@ impl Rescored {
     }
 }
 
+/// Which geometry the EPE of a reranking gets.
+#[derive(Clone, Copy)]
+pub enum Epe<'g> {
+    /// No EPE (every row but the EPE ones).
+    Off,
+    /// The true `F` for candidates of the query's instance, a random one
+    /// otherwise: an upper bound (`rrt-epe-oracle`).
+    Oracle,
+    /// `F` estimated from each query–candidate image pair where reliable, a
+    /// random one otherwise: the paper's EPE row (`rrt-epe`). Image indices
+    /// are the cache's.
+    Estimated(&'g crate::test_geometry::TestGeometry),
+}
+
+impl From<bool> for Epe<'_> {
+    /// `true`: the oracle.
+    fn from(oracle: bool) -> Self {
+        if oracle {
+            Epe::Oracle
+        } else {
+            Epe::Off
+        }
+    }
+}
+
 /// Weights `w` of the fused score tried on validation: 0 is the global
 /// ranking itself; the logits of a trained RRT are O(1–10), the similarity
 /// term `cos / 0.05` spans O(10) over a top-k.
@@ -129,19 +154,18 @@ pub const FUSION_WEIGHTS: &[f64] = &[0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
 
 /// The global ranking of every query of `cache` (descriptors `global`) and
 /// the RRT's logits for its top `k`; the queries are the first `queries`
-/// items (`None`: all), the gallery all of them. With `epe_oracle` the RRT gets the EPE
-/// of the true F for candidates of the query's instance and of a random F
-/// otherwise — an oracle upper bound, not the paper's EPE row (its
-/// test-time F needs a pseudo-geometry estimator).
-pub fn rescore(
+/// items (`None`: all), the gallery all of them. `epe` picks the EPE's
+/// geometry ([`Epe`]; a `bool` means the oracle or none).
+pub fn rescore<'g>(
     model: &RetrievalModel,
     cache: &FeatureCache,
     global: &Tensor,
     k: usize,
     queries: Option<usize>,
-    epe_oracle: bool,
+    epe: impl Into<Epe<'g>>,
     seed: u64,
 ) -> Result<Rescored> {
+    let epe = epe.into();
     let device = cache.maps.device();
     let n = cache.len();
     let nq = queries.unwrap_or(n).min(n);
@@ -170,19 +194,27 @@ pub fn rescore(
             .get(q as i64)
             .unsqueeze(0)
             .expand([ix.len() as i64, -1, -1, -1], false);
-        let epe = if epe_oracle {
-            let c1: Vec<_> = top.iter().map(|_| cache.cameras[q].clone()).collect();
-            let c2: Vec<_> = top
-                .iter()
-                .map(|&j| cache.cameras[j as usize].clone())
-                .collect();
-            let m: Vec<bool> = top
-                .iter()
-                .map(|&j| cache.labels[j as usize] == cache.labels[q])
-                .collect();
-            Some(epe_batch(&c1, &c2, &m, cache.s, &mut rng, device)?)
-        } else {
-            None
+        let c1: Vec<_> = top.iter().map(|_| cache.cameras[q].clone()).collect();
+        let c2: Vec<_> = top
+            .iter()
+            .map(|&j| cache.cameras[j as usize].clone())
+            .collect();
+        let epe = match epe {
+            Epe::Off => None,
+            Epe::Oracle => {
+                let m: Vec<bool> = top
+                    .iter()
+                    .map(|&j| cache.labels[j as usize] == cache.labels[q])
+                    .collect();
+                Some(epe_batch(&c1, &c2, &m, cache.s, &mut rng, device)?)
+            }
+            Epe::Estimated(geo) => {
+                let fs = top
+                    .iter()
+                    .map(|&j| geo.f(q, j as usize))
+                    .collect::<Result<Vec<_>>>()?;
+                Some(epe_batch_of(&c1, &c2, &fs, cache.s, &mut rng, device)?)
+            }
         };
         let logits = tch::no_grad(|| {
             model

@@ -70,6 +70,7 @@ pub mod rerank;
 pub mod run;
 pub mod shipped;
 pub mod split;
+pub mod test_geometry;
 
 #[cfg(test)]
 mod testutil;

@@ -687,7 +687,21 @@ pub fn epe_angles(
     s: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<(Vec<f32>, Vec<f32>)> {
-    let f = match matching.then(|| fundamental(c1, c2).ok()).flatten() {
+    let f = matching.then(|| fundamental(c1, c2).ok()).flatten();
+    epe_angles_of(c1, c2, f, s, rng)
+}
+
+/// Epipolar-plane angles of the EPE from a given `F` of the pair's network
+/// inputs (true or estimated), or from a random rank-2 `F` through their
+/// intrinsics when `None`.
+pub fn epe_angles_of(
+    c1: &Camera,
+    c2: &Camera,
+    f: Option<nalgebra::Matrix3<f64>>,
+    s: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let f = match f {
         Some(f) => f,
         None => random_fundamental(rng, &c1.k, &c2.k)?,
     };
@@ -715,17 +729,41 @@ pub(crate) fn epe_batch(
     rng: &mut ChaCha8Rng,
     device: Device,
 ) -> Result<(Tensor, Tensor)> {
+    let fs = cams1
+        .iter()
+        .zip(cams2)
+        .zip(matching)
+        .map(|((c1, c2), &m)| {
+            let (c1, c2) = c1
+                .as_ref()
+                .zip(c2.as_ref())
+                .context("EPE needs a camera for every image")?;
+            Ok(m.then(|| fundamental(c1, c2).ok()).flatten())
+        })
+        .collect::<Result<Vec<_>>>()?;
+    epe_batch_of(cams1, cams2, &fs, s, rng, device)
+}
+
+/// EPE angle tensors of pairs with the given `F`s (`None`: a random one).
+pub(crate) fn epe_batch_of(
+    cams1: &[Option<Camera>],
+    cams2: &[Option<Camera>],
+    fs: &[Option<nalgebra::Matrix3<f64>>],
+    s: usize,
+    rng: &mut ChaCha8Rng,
+    device: Device,
+) -> Result<(Tensor, Tensor)> {
     let (mut x, mut y) = (Vec::new(), Vec::new());
-    for ((c1, c2), &m) in cams1.iter().zip(cams2).zip(matching) {
+    for ((c1, c2), f) in cams1.iter().zip(cams2).zip(fs) {
         let (c1, c2) = c1
             .as_ref()
             .zip(c2.as_ref())
             .context("EPE needs a camera for every image")?;
-        let (a, b) = epe_angles(c1, c2, m, s, rng)?;
+        let (a, b) = epe_angles_of(c1, c2, *f, s, rng)?;
         x.extend(a);
         y.extend(b);
     }
-    let b = matching.len() as i64;
+    let b = fs.len() as i64;
     let t = |v: Vec<f32>| {
         Tensor::from_slice(&v)
             .view([b, (s * s) as i64])

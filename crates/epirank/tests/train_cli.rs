@@ -190,7 +190,7 @@ fn train_resume_and_table1() {
     assert!(out.contains("table1.md"), "{out}");
     let summary = json(&t1.join("summary.json"));
     let rows = summary["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 18);
+    assert_eq!(rows.len(), 20);
     for r in rows {
         for k in [
             "method",
@@ -223,18 +223,28 @@ fn train_resume_and_table1() {
             .join("metrics.json");
         assert_eq!(&json(&path), r);
     }
-    // rrt-fused-epi reuses rrt-epi's runs: its folder trains nothing.
-    let mut own: Vec<_> = std::fs::read_dir(t1.join("full/seed-0/rrt-fused-epi"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    own.sort();
-    assert_eq!(own, ["metrics.json", "ranks.json"]);
+    // rrt-fused-epi reuses rrt-epi's runs and rrt-epe rrt-epe-oracle's:
+    // their folders train nothing.
+    for row in ["rrt-fused-epi", "rrt-epe"] {
+        let mut own: Vec<_> = std::fs::read_dir(t1.join("full/seed-0").join(row))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        own.sort();
+        assert_eq!(own, ["metrics.json", "ranks.json"], "{row}");
+    }
+    // rrt-epe estimated F for every query–candidate pair it reranked.
+    for r in rows.iter().filter(|r| r["method"] == "rrt-epe") {
+        let est = &r["estimated_f"];
+        assert!(est["pairs"].as_u64().unwrap() > 0, "{r}");
+        assert!(est["reliable"].as_u64().unwrap() <= est["pairs"].as_u64().unwrap());
+    }
     let table = std::fs::read_to_string(t1.join("table1.md")).unwrap();
     for label in [
         "Epipolar Loss",
         "Max-Epipolar",
         "EPE (oracle",
+        "EPE (F estimated",
         "finetune",
         "fused with global",
         "full: R@1",

@@ -10,7 +10,11 @@
 //!   augmented images, guides following each crop and flip;
 //! - `rrt-epe-oracle`: RRT with the Epipolar Positional Encoding of the true
 //!   F for matching pairs and a random F otherwise, at training and at test
-//!   time — an oracle upper bound, not the paper's EPE row;
+//!   time — an oracle upper bound;
+//! - `rrt-epe`: the paper's EPE row — `rrt-epe-oracle`'s training (the same
+//!   run), tested with `F` estimated from each query–candidate image pair
+//!   (SIFT + MAGSAC++, [`crate::test_geometry`]) where reliable and a random
+//!   `F` otherwise, so no pose or label is used at test time;
 //! - `rrt-epi`, `rrt-maxepi`: RRT with λ·L_EPI or λ·L_MaxEPI;
 //! - `rrt-fused` (beyond the paper): `rrt-frozen`'s training (same config
 //!   and seed, so the same trajectory) scoring `cos / τ + w · logit`, the

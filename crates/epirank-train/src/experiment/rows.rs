@@ -14,7 +14,7 @@ use tch::{Device, Tensor};
 use super::{Preset, SettingData, KS};
 use crate::augment::{aug_cache, aug_cache_dir, AUG_SEED};
 use crate::cache::{finetuned_test_cache, normalization};
-use crate::evaluate::{attention_agreement, rescore, Score};
+use crate::evaluate::{attention_agreement, rescore, Epe, Score};
 use crate::extract::lite0_weights;
 use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
 use crate::output::{emit, write_json};
@@ -24,6 +24,8 @@ use crate::rerank::{
 };
 use crate::run::{fit, FitSpec, RunDir};
 use crate::split::MIN_INSTANCES_FOR_VAL;
+use crate::test_geometry::TestGeometry;
+use epirank_geometry::estimate::EstimatorConfig;
 
 /// The rows of Table 1, in the paper's order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -35,6 +37,10 @@ pub enum Method {
     RrtFrozen,
     RrtFinetune,
     RrtEpeOracle,
+    /// The paper's EPE row: `rrt-epe-oracle`'s training (the same run),
+    /// tested with `F` estimated from each query–candidate image pair
+    /// (SIFT + MAGSAC++; a random `F` where unreliable) instead of the truth.
+    RrtEpe,
     RrtEpi,
     RrtMaxepi,
     /// Beyond the paper: `rrt-frozen`'s training (the same run), its logit
@@ -47,12 +53,13 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 9] = [
+    pub const ALL: [Method; 10] = [
         Method::GlobalPretrained,
         Method::GlobalTrained,
         Method::RrtFrozen,
         Method::RrtFinetune,
         Method::RrtEpeOracle,
+        Method::RrtEpe,
         Method::RrtEpi,
         Method::RrtMaxepi,
         Method::RrtFused,
@@ -66,6 +73,7 @@ impl Method {
             Method::RrtFrozen => "rrt-frozen",
             Method::RrtFinetune => "rrt-finetune",
             Method::RrtEpeOracle => "rrt-epe-oracle",
+            Method::RrtEpe => "rrt-epe",
             Method::RrtEpi => "rrt-epi",
             Method::RrtMaxepi => "rrt-maxepi",
             Method::RrtFused => "rrt-fused",
@@ -81,6 +89,7 @@ impl Method {
             Method::RrtFrozen => "RRT + Lite0 (frozen)",
             Method::RrtFinetune => "RRT + Lite0 (finetune)",
             Method::RrtEpeOracle => "RRT w/ EPE (oracle F, upper bound)",
+            Method::RrtEpe => "RRT w/ EPE (F estimated at test time)",
             Method::RrtEpi => "RRT w/ Epipolar Loss",
             Method::RrtMaxepi => "RRT w/ Max-Epipolar Loss",
             Method::RrtFused => "RRT (frozen) fused with global, w on val",
@@ -108,7 +117,7 @@ impl Method {
                 epi_lr: None,
                 ..p.finetune.clone()
             }),
-            Method::RrtEpeOracle => Some(RerankConfig { epe: true, ..plain }),
+            Method::RrtEpeOracle | Method::RrtEpe => Some(RerankConfig { epe: true, ..plain }),
             Method::RrtEpi => Some(RerankConfig {
                 epi: EpiLoss::Epi,
                 ..base
@@ -512,6 +521,14 @@ fn rrt_row(
             )?;
             (m, r, None)
         }
+        Method::RrtEpe => {
+            // rrt-epe-oracle's training: only the test-time F differs.
+            let odir = group.join(Method::RrtEpeOracle.name()).join("run");
+            let l = format!("rrt-epe-oracle {} seed {seed}", sd.setting);
+            let init = RunDir::model_path_of(&gpath);
+            let (m, r) = rrt_model(sd, preset, &cfg, &init, &globals, seed, &odir, &l, None)?;
+            (m, r, None)
+        }
         Method::RrtFused => {
             // The same trajectory as rrt-frozen (same config but for the
             // selection): its run keeps the best fused epoch beside the best
@@ -583,7 +600,23 @@ fn rrt_row(
     let t1 = Instant::now();
     let finetuned = finetuned_test_cache(&m, cfg.stage, &sd.test_manifest, sd.masked)?;
     let test = finetuned.as_ref().unwrap_or(&sd.test);
-    let rescored = rescore(&m, test, &globals.test, preset.k, None, cfg.epe, seed)?;
+    let geo = if method == Method::RrtEpe {
+        let fill = normalization(m.config.backbone).mean_colour();
+        Some(TestGeometry::new(
+            &sd.test_manifest,
+            m.config.image_size,
+            sd.masked,
+            fill,
+            &EstimatorConfig::default(),
+        )?)
+    } else {
+        None
+    };
+    let epe = match &geo {
+        Some(g) => Epe::Estimated(g),
+        None => cfg.epe.into(),
+    };
+    let rescored = rescore(&m, test, &globals.test, preset.k, None, epe, seed)?;
     let (score, fusion_w) = if fused {
         let v = rescore(
             &m,
@@ -613,7 +646,7 @@ fn rrt_row(
         run.best()?
     };
     let train_s = match method {
-        Method::RrtFused => 0.0,
+        Method::RrtFused | Method::RrtEpe => 0.0,
         _ if !sweep_s.is_nan() => sweep_s,
         _ => logged_seconds(&run),
     };
@@ -623,6 +656,10 @@ fn rrt_row(
     r["selected_epoch"] = json!(selected.map(|b| b.epoch));
     r["fusion_w"] = json!(fusion_w);
     r["lambda"] = json!(lambda);
+    if let Some(g) = &geo {
+        let (pairs, reliable) = g.counts();
+        r["estimated_f"] = json!({"pairs": pairs, "reliable": reliable});
+    }
     if !lambda_val.is_empty() {
         r["lambda_val"] = json!(lambda_val);
     }
