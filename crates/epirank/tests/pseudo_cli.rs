@@ -491,3 +491,79 @@ fn sop_layout_trains_the_epipolar_loss_on_pseudo_geometry() {
     let r1 = m["R@1"].as_f64().unwrap();
     assert!((0.0..=100.0).contains(&r1), "{m}");
 }
+
+/// `dataset pseudo-geometry` killed hard (SIGKILL) once its partial file
+/// holds finished instances: nothing is read back as complete, and the
+/// re-run ends with exactly the pairs of an uninterrupted run.
+#[test]
+fn pseudo_geometry_killed_hard_resumes_to_the_same_pairs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ret, _) = tiny_retrieve(dir.path(), 4, 8, 24, 224);
+    let train = ret.join("train.jsonl");
+    let (straight, killed) = (
+        dir.path().join("straight.json"),
+        dir.path().join("killed.json"),
+    );
+    let args = |out: &Path| {
+        vec![
+            "dataset".to_string(),
+            "pseudo-geometry".into(),
+            "--manifest".into(),
+            s(&train).into(),
+            "--out".into(),
+            s(out).into(),
+            "--threads".into(),
+            "1".into(),
+        ]
+    };
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_epirank"))
+        .args(args(&killed))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let partial = epirank_partial(&killed);
+    let t = std::time::Instant::now();
+    loop {
+        let lines = std::fs::read_to_string(&partial)
+            .map(|t| t.lines().count())
+            .unwrap_or(0);
+        // The header and at least one finished chunk of instances.
+        if lines >= 2 {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "finished before it could be killed"
+        );
+        assert!(
+            t.elapsed().as_secs() < 120,
+            "no progress in the partial file"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !killed.exists(),
+        "a killed run left a complete-looking artefact"
+    );
+    let kept = std::fs::read_to_string(&partial).unwrap().lines().count() - 1;
+    let run = |out: &Path| {
+        let v = args(out);
+        ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    };
+    run(&killed);
+    run(&straight);
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (k, st) = (read(&killed), read(&straight));
+    assert!(
+        kept >= 1 && kept < st["summary"]["instances"].as_u64().unwrap() as usize,
+        "{kept}"
+    );
+    assert_eq!(k["pairs"], st["pairs"]);
+    assert_eq!(k["images"], st["images"]);
+    assert_eq!(k["summary"]["reliable"], st["summary"]["reliable"]);
+}
