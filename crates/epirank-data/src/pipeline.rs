@@ -131,6 +131,17 @@ pub fn decode_rgb(path: &Path) -> Result<(RgbImage, u32)> {
     Ok((orient(img, o).to_rgb8(), o))
 }
 
+/// Decodes an image upright, fills its background with `fill` where a
+/// `mask` is given (the masked setting), and converts it to grey: what the
+/// image-only `F` estimator sees.
+pub fn decode_grey(path: &Path, mask: Option<(&Path, [u8; 3])>) -> Result<GrayImage> {
+    let (mut rgb, _) = decode_rgb(path)?;
+    if let Some((mp, fill)) = mask {
+        mask_background(&mut rgb, &decode_mask(mp)?, mp, fill)?;
+    }
+    Ok(image::DynamicImage::ImageRgb8(rgb).to_luma8())
+}
+
 /// Decodes a mask as 8-bit grayscale.
 pub fn decode_mask(path: &Path) -> Result<GrayImage> {
     image::open(path)

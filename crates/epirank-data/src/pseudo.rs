@@ -121,7 +121,7 @@ struct InstanceResult {
 }
 
 /// The estimator's view of a decoded grey image.
-fn view(g: &image::GrayImage) -> GrayImage<'_> {
+pub fn gray_view(g: &image::GrayImage) -> GrayImage<'_> {
     GrayImage {
         width: g.width(),
         height: g.height(),
@@ -176,12 +176,11 @@ fn run_instance(
     let mut feats = Vec::with_capacity(ix.len());
     for &i in ix {
         let path = manifest.image_path(i);
-        let (rgb, _) = crate::pipeline::decode_rgb(&path).map_err(|e| DataError::Format {
+        let grey = crate::pipeline::decode_grey(&path, None).map_err(|e| DataError::Format {
             path: path.clone(),
             reason: format!("{e}; fix or remove the image in the manifest"),
         })?;
-        let grey = image::DynamicImage::ImageRgb8(rgb).to_luma8();
-        let f = detect(view(&grey), config, &manifest.records[i].path).map_err(|e| {
+        let f = detect(gray_view(&grey), config, &manifest.records[i].path).map_err(|e| {
             DataError::Geometry {
                 context: path.display().to_string(),
                 source: e,
@@ -580,11 +579,7 @@ pub fn accuracy(
     let norm_fill = [124u8, 116, 104];
     let load = |seq: &str, category: &str, f: &FrameAnnotation| -> Result<image::GrayImage> {
         let path = root.join(&f.image.path);
-        let (mut rgb, _) = crate::pipeline::decode_rgb(&path).map_err(|e| DataError::Format {
-            path: path.clone(),
-            reason: e.to_string(),
-        })?;
-        if options.masked {
+        let mask = if options.masked {
             let m = f.mask.as_ref().ok_or_else(|| DataError::Format {
                 path: root.join(category),
                 reason: format!(
@@ -592,19 +587,16 @@ pub fn accuracy(
                     f.frame_number
                 ),
             })?;
-            let mp = root.join(&m.path);
-            let mask = crate::pipeline::decode_mask(&mp).map_err(|e| DataError::Format {
-                path: mp.clone(),
+            Some(root.join(&m.path))
+        } else {
+            None
+        };
+        crate::pipeline::decode_grey(&path, mask.as_deref().map(|m| (m, norm_fill))).map_err(|e| {
+            DataError::Format {
+                path: path.clone(),
                 reason: e.to_string(),
-            })?;
-            crate::pipeline::mask_background(&mut rgb, &mask, &mp, norm_fill).map_err(|e| {
-                DataError::Format {
-                    path: mp.clone(),
-                    reason: e.to_string(),
-                }
-            })?;
-        }
-        Ok(image::DynamicImage::ImageRgb8(rgb).to_luma8())
+            }
+        })
     };
     for (done, (category, instance)) in names.iter().enumerate() {
         progress(done, names.len());
@@ -649,6 +641,10 @@ pub fn accuracy(
                 .acos()
                 .to_degrees()
         };
+        // Frame 0 is one side of every target's pair: decode it and find
+        // the points it sees once per instance, when first needed.
+        let mut first_image: Option<image::GrayImage> = None;
+        let mut first_seen: Option<Vec<bool>> = None;
         for (k, &target) in options.baselines.iter().enumerate() {
             if acc[k].pairs >= options.pairs {
                 continue;
@@ -663,20 +659,20 @@ pub fn accuracy(
             if (ang - target).abs() > options.tolerance {
                 continue;
             }
-            let (g1, g2) = (
-                load(seq, category, frames[0])?,
-                load(seq, category, frames[b])?,
-            );
+            if first_image.is_none() {
+                first_image = Some(load(seq, category, frames[0])?);
+            }
+            let g1 = first_image.as_ref().expect("decoded above");
+            let g2 = load(seq, category, frames[b])?;
             let t = Instant::now();
-            let est = epirank_geometry::estimate::estimate(view(&g1), view(&g2), config).map_err(
-                |e| DataError::Geometry {
-                    context: format!(
-                        "{instance}: frames {} and {}",
-                        frames[0].frame_number, frames[b].frame_number
-                    ),
-                    source: e,
-                },
-            )?;
+            let est = epirank_geometry::estimate::estimate(gray_view(g1), gray_view(&g2), config)
+                .map_err(|e| DataError::Geometry {
+                context: format!(
+                    "{instance}: frames {} and {}",
+                    frames[0].frame_number, frames[b].frame_number
+                ),
+                source: e,
+            })?;
             let a = &mut acc[k];
             a.secs += t.elapsed().as_secs_f64();
             a.pairs += 1;
@@ -686,10 +682,9 @@ pub fn accuracy(
             };
             a.reliable += 1;
             let (c1, c2) = (&cams[0], &cams[b]);
-            let (v1, v2) = (
-                epirank_geometry::visible_points(&pts, c1, tol),
-                epirank_geometry::visible_points(&pts, c2, tol),
-            );
+            let v1 =
+                first_seen.get_or_insert_with(|| epirank_geometry::visible_points(&pts, c1, tol));
+            let v2 = epirank_geometry::visible_points(&pts, c2, tol);
             let guide = epipolar_guides(
                 &f,
                 (c1.width, c1.height),

@@ -82,13 +82,19 @@ fn network_view(
     Ok((view, cam))
 }
 
-fn png_uri(img: &RgbImage) -> Result<String> {
+/// The PNG file bytes of an image.
+pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
     img.write_to(
         &mut std::io::Cursor::new(&mut bytes),
         image::ImageFormat::Png,
     )
     .context("encoding PNG")?;
+    Ok(bytes)
+}
+
+fn png_uri(img: &RgbImage) -> Result<String> {
+    let bytes = png_bytes(img)?;
     Ok(format!(
         "data:image/png;base64,{}",
         base64::engine::general_purpose::STANDARD.encode(&bytes)

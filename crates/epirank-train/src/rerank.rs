@@ -729,18 +729,16 @@ pub(crate) fn epe_batch(
     rng: &mut ChaCha8Rng,
     device: Device,
 ) -> Result<(Tensor, Tensor)> {
-    let fs = cams1
+    // A missing camera is refused by `epe_batch_of`.
+    let fs: Vec<_> = cams1
         .iter()
         .zip(cams2)
         .zip(matching)
-        .map(|((c1, c2), &m)| {
-            let (c1, c2) = c1
-                .as_ref()
-                .zip(c2.as_ref())
-                .context("EPE needs a camera for every image")?;
-            Ok(m.then(|| fundamental(c1, c2).ok()).flatten())
+        .map(|((c1, c2), &m)| match (c1, c2) {
+            (Some(c1), Some(c2)) if m => fundamental(c1, c2).ok(),
+            _ => None,
         })
-        .collect::<Result<Vec<_>>>()?;
+        .collect();
     epe_batch_of(cams1, cams2, &fs, s, rng, device)
 }
 

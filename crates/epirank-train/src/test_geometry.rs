@@ -15,7 +15,8 @@ use std::sync::Mutex;
 
 use anyhow::{Context, Result};
 use epirank_data::manifest::Manifest;
-use epirank_data::pipeline::{decode_mask, decode_rgb, mask_background, test_plan};
+use epirank_data::pipeline::{decode_grey, test_plan};
+use epirank_data::pseudo::gray_view;
 use epirank_geometry::estimate::{detect, estimate_from_features, EstimatorConfig, Features};
 use epirank_geometry::{transform_fundamental, ImageTransform};
 use nalgebra::Matrix3;
@@ -54,24 +55,19 @@ impl TestGeometry {
             .into_par_iter()
             .map(|i| {
                 let path = manifest.image_path(i);
-                let (mut rgb, _) = decode_rgb(&path)?;
-                if masked {
-                    let mp = manifest.mask_path(i).with_context(|| {
+                let mask = if masked {
+                    Some(manifest.mask_path(i).with_context(|| {
                         format!(
                             "{} line {}: the masked setting needs a mask",
                             manifest.source.display(),
                             i + 1
                         )
-                    })?;
-                    mask_background(&mut rgb, &decode_mask(&mp)?, &mp, fill)?;
-                }
-                let grey = image::DynamicImage::ImageRgb8(rgb).to_luma8();
-                let g = epirank_geometry::estimate::GrayImage {
-                    width: grey.width(),
-                    height: grey.height(),
-                    data: grey.as_raw(),
+                    })?)
+                } else {
+                    None
                 };
-                let f = detect(g, config, &manifest.records[i].path)
+                let grey = decode_grey(&path, mask.as_deref().map(|m| (m, fill)))?;
+                let f = detect(gray_view(&grey), config, &manifest.records[i].path)
                     .with_context(|| path.display().to_string())?;
                 let t = test_plan(grey.width(), grey.height(), size).transform()?;
                 bar.inc(1);

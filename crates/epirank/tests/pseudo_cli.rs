@@ -118,14 +118,7 @@ fn pseudo_geometry_covers_every_ordered_pair_and_resumes() {
     let (ret, _) = tiny_retrieve(dir.path(), 2, 4, 24, 224);
     let train = ret.join("train.jsonl");
     let out = dir.path().join("pg.json");
-    let text = ok(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        s(&train),
-        "--out",
-        s(&out),
-    ]);
+    let text = ok(&pseudo_geometry(&train, &out, &[]));
     assert!(text.contains("reliable"), "{text}");
     assert!(
         !epirank_partial(&out).exists(),
@@ -160,14 +153,7 @@ fn pseudo_geometry_covers_every_ordered_pair_and_resumes() {
     assert_eq!(pg["summary"]["pairs"].as_u64().unwrap() as usize, want);
     // Re-running on a complete artefact is a no-op.
     let before = std::fs::read(&out).unwrap();
-    ok(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        s(&train),
-        "--out",
-        s(&out),
-    ]);
+    ok(&pseudo_geometry(&train, &out, &[]));
     assert_eq!(std::fs::read(&out).unwrap(), before);
 
     // A partial file with one finished instance (marked so that reuse shows)
@@ -201,14 +187,7 @@ fn pseudo_geometry_covers_every_ordered_pair_and_resumes() {
         format!("{header}\n{line}\n{{\"instance\": \"torn"),
     )
     .unwrap();
-    ok(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        s(&train),
-        "--out",
-        s(&resumed),
-    ]);
+    ok(&pseudo_geometry(&train, &resumed, &[]));
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&resumed).unwrap()).unwrap();
     let rp = r["pairs"].as_array().unwrap();
     assert_eq!(rp.len(), want);
@@ -228,40 +207,17 @@ fn pseudo_geometry_covers_every_ordered_pair_and_resumes() {
     let mut h2 = header.clone();
     h2["estimator"]["ratio"] = serde_json::json!(0.7);
     std::fs::write(epirank_partial(&other), format!("{h2}\n")).unwrap();
-    let err = fails(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        s(&train),
-        "--out",
-        s(&other),
-    ]);
+    let err = fails(&pseudo_geometry(&train, &other, &[]));
     assert!(
         err.contains("other estimator settings") && err.contains("partial"),
         "{err}"
     );
-    let err = fails(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        s(&train),
-        "--out",
-        s(&out),
-        "--ratio",
-        "0.7",
-    ]);
+    let err = fails(&pseudo_geometry(&train, &out, &["--ratio", "0.7"]));
     assert!(
         err.contains("pg.json") && err.contains("other settings"),
         "{err}"
     );
-    let err = fails(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        "/no/train.jsonl",
-        "--out",
-        s(&other),
-    ]);
+    let err = fails(&pseudo_geometry(Path::new("/no/train.jsonl"), &other, &[]));
     assert!(err.contains("/no/train.jsonl"), "{err}");
 
     // The accuracy study runs on the same benchmark and prints its table.
@@ -281,6 +237,20 @@ fn pseudo_geometry_covers_every_ordered_pair_and_resumes() {
         4,
         "{table}"
     );
+}
+
+/// `dataset pseudo-geometry --manifest M --out OUT EXTRA…` as arguments.
+fn pseudo_geometry<'a>(manifest: &'a Path, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "dataset",
+        "pseudo-geometry",
+        "--manifest",
+        s(manifest),
+        "--out",
+        s(out),
+    ];
+    v.extend_from_slice(extra);
+    v
 }
 
 fn epirank_partial(out: &Path) -> std::path::PathBuf {
@@ -357,16 +327,11 @@ fn sop_layout_trains_the_epipolar_loss_on_pseudo_geometry() {
     assert!(!manifest.contains("\"camera\""), "SOP has no cameras");
 
     let pg = dir.path().join("pg.json");
-    ok(&[
-        "dataset",
-        "pseudo-geometry",
-        "--manifest",
-        s(&sop.join("train.jsonl")),
-        "--out",
-        s(&pg),
-        "--contrast-threshold",
-        "0.01",
-    ]);
+    ok(&pseudo_geometry(
+        &sop.join("train.jsonl"),
+        &pg,
+        &["--contrast-threshold", "0.01"],
+    ));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&pg).unwrap()).unwrap();
     assert_eq!(v["summary"]["pairs"], 4 * 5 * 4);
     assert!(
@@ -390,8 +355,7 @@ fn sop_layout_trains_the_epipolar_loss_on_pseudo_geometry() {
         "--epochs",
         "2",
     ]);
-    // Without cameras or pseudo-geometry the Epipolar Loss is refused, saying what to do.
-    let err = fails(&[
+    let rerank = [
         "train",
         "rerank",
         "--data",
@@ -408,29 +372,12 @@ fn sop_layout_trains_the_epipolar_loss_on_pseudo_geometry() {
         "2",
         "--k",
         "5",
-    ]);
+    ];
+    // Without cameras or pseudo-geometry the Epipolar Loss is refused, saying what to do.
+    let err = fails(&rerank);
     assert!(err.contains("pseudo-geometry"), "{err}");
     assert!(!r.exists(), "a refused run leaves no folder behind");
-    ok(&[
-        "train",
-        "rerank",
-        "--data",
-        data,
-        "--global",
-        s(&g),
-        "--out",
-        s(&r),
-        "--cache-dir",
-        s(&cache),
-        "--epi",
-        "epi",
-        "--epochs",
-        "2",
-        "--k",
-        "5",
-        "--pseudo-geometry",
-        s(&pg),
-    ]);
+    ok(&[&rerank[..], &["--pseudo-geometry", s(&pg)]].concat());
     let log: Vec<serde_json::Value> = std::fs::read_to_string(r.join("log.jsonl"))
         .unwrap()
         .lines()
@@ -504,20 +451,8 @@ fn pseudo_geometry_killed_hard_resumes_to_the_same_pairs() {
         dir.path().join("straight.json"),
         dir.path().join("killed.json"),
     );
-    let args = |out: &Path| {
-        vec![
-            "dataset".to_string(),
-            "pseudo-geometry".into(),
-            "--manifest".into(),
-            s(&train).into(),
-            "--out".into(),
-            s(out).into(),
-            "--threads".into(),
-            "1".into(),
-        ]
-    };
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_epirank"))
-        .args(args(&killed))
+        .args(pseudo_geometry(&train, &killed, &["--threads", "1"]))
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -549,12 +484,9 @@ fn pseudo_geometry_killed_hard_resumes_to_the_same_pairs() {
         "a killed run left a complete-looking artefact"
     );
     let kept = std::fs::read_to_string(&partial).unwrap().lines().count() - 1;
-    let run = |out: &Path| {
-        let v = args(out);
-        ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
-    };
-    run(&killed);
-    run(&straight);
+    for out in [&killed, &straight] {
+        ok(&pseudo_geometry(&train, out, &["--threads", "1"]));
+    }
     let read = |p: &Path| -> serde_json::Value {
         serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
     };

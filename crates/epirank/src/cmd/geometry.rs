@@ -15,7 +15,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use epirank_geometry::estimate::{estimate, Estimate, EstimatorConfig, GrayImage};
+use epirank_data::pseudo::gray_view;
+use epirank_geometry::estimate::{estimate, Estimate, EstimatorConfig};
 use epirank_geometry::{
     camera_pair_from_json, epipolar_guides, fundamental, json::matrix3_to_json, EpipolarGuides,
     GuideRule,
@@ -176,14 +177,6 @@ pub fn load_image(path: &Path) -> Result<(RgbImage, image::GrayImage)> {
         .map_err(|e| anyhow::anyhow!("{e} (expected a PNG or JPEG image)"))?;
     let grey = image::DynamicImage::ImageRgb8(rgb.clone()).to_luma8();
     Ok((rgb, grey))
-}
-
-pub fn gray_view(g: &image::GrayImage) -> GrayImage<'_> {
-    GrayImage {
-        width: g.width(),
-        height: g.height(),
-        data: g.as_raw(),
-    }
 }
 
 /// The stable JSON of one estimate.
@@ -422,13 +415,7 @@ pub fn render_guides_png(g: &EpipolarGuides) -> Result<Vec<u8>> {
             }
         }
     }
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )
-    .context("encoding PNG")?;
-    Ok(bytes)
+    epirank_search::report::png_bytes(&img)
 }
 
 /// Both images side by side (image 2 to the right, tops aligned): up to 60
@@ -467,13 +454,7 @@ pub fn render_estimate_png(a: &RgbImage, b: &RgbImage, est: &Estimate) -> Result
             Rgb([0, 255, 120]),
         );
     }
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )
-    .context("encoding PNG")?;
-    Ok(bytes)
+    epirank_search::report::png_bytes(&img)
 }
 
 /// A one-pixel segment between two points, clipped to the image.
