@@ -15,5 +15,6 @@
 pub mod backbone;
 pub mod loss;
 pub mod model;
+pub mod precision;
 pub mod rrt;
 pub mod weights;

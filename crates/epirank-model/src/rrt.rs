@@ -142,8 +142,10 @@ impl SelfAttention {
         }
     }
 
-    /// x: [B, L, d] → (out [B, L, d], raw logits [B, H, L, L]).
-    fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
+    /// x: [B, L, d] → (out [B, L, d], raw logits [B, H, L, L] when
+    /// `scores`; otherwise libtorch's fused attention, which never
+    /// materialises them).
+    fn forward(&self, x: &Tensor, scores: bool) -> (Tensor, Option<Tensor>) {
         let (b, l, d) = x.size3().expect("tokens are [B, L, d]");
         let dh = d / self.heads;
         let qkv = x.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
@@ -152,14 +154,24 @@ impl SelfAttention {
         let q = split(parts.next().expect("q"));
         let k = split(parts.next().expect("k"));
         let v = split(parts.next().expect("v"));
-        let scores = q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt();
-        let out = scores
-            .softmax(-1, Kind::Float)
-            .matmul(&v)
-            .permute([0, 2, 1, 3])
-            .contiguous()
-            .view([b, l, d]);
-        (self.out_proj.forward(&out), scores)
+        let (out, raw) = if scores {
+            let raw = q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt();
+            (raw.softmax(-1, Kind::Float).matmul(&v), Some(raw))
+        } else {
+            let out = Tensor::scaled_dot_product_attention(
+                &q,
+                &k,
+                &v,
+                None::<Tensor>,
+                0.0,
+                false,
+                None,
+                false,
+            );
+            (out, None)
+        };
+        let out = out.permute([0, 2, 1, 3]).contiguous().view([b, l, d]);
+        (self.out_proj.forward(&out), raw)
     }
 }
 
@@ -188,9 +200,10 @@ impl EncoderLayer {
         }
     }
 
-    /// x: [B, L, d] → (y [B, L, d], raw attention logits [B, H, L, L]).
-    fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
-        let (a, scores) = self.self_attn.forward(x);
+    /// x: [B, L, d] → (y [B, L, d], raw attention logits [B, H, L, L] when
+    /// `scores`).
+    fn forward(&self, x: &Tensor, scores: bool) -> (Tensor, Option<Tensor>) {
+        let (a, scores) = self.self_attn.forward(x, scores);
         let x = self.norm1.forward(&(x + a));
         let f = self.linear2.forward(&self.linear1.forward(&x).relu());
         (self.norm2.forward(&(x + f)), scores)
@@ -300,9 +313,11 @@ impl Rrt {
         let mut x = Tensor::cat(&[cls, src, sep, tgt], 1);
         let mut last_scores = None;
         for (i, layer) in self.layers.iter().enumerate() {
-            let (y, scores) = layer.forward(&x);
-            if i + 1 == self.layers.len() {
-                last_scores = Some(scores);
+            // Only the last layer's raw logits are ever returned.
+            let want = attention.is_some() && i + 1 == self.layers.len();
+            let (y, scores) = layer.forward(&x, want);
+            if want {
+                last_scores = scores;
             }
             x = y;
         }
@@ -324,5 +339,286 @@ impl Rrt {
             _ => (None, None),
         };
         RrtOutput { logits, a12, a21 }
+    }
+}
+
+/// One encoder layer's weights, detached and in the scorer's precision.
+#[derive(Debug)]
+struct ScorerLayer {
+    in_w: Tensor,
+    in_b: Tensor,
+    out_w: Tensor,
+    out_b: Tensor,
+    l1_w: Tensor,
+    l1_b: Tensor,
+    l2_w: Tensor,
+    l2_b: Tensor,
+    n1_w: Tensor,
+    n1_b: Tensor,
+    n2_w: Tensor,
+    n2_b: Tensor,
+}
+
+/// The RRT's inference path for reranking (issue #13): the match logits
+/// only, no attention maps, no autograd.
+///
+/// The same function as [`Rrt::forward`] (a test holds the two to 1e-4 in
+/// fp32), computed with fused kernels: the token biases (position + segment
+/// encodings) and the CLS / SEP rows precomputed for one grid size,
+/// libtorch's fused `scaled_dot_product_attention` (no `[B, H, L, L]`
+/// score tensor is materialised), in-place ReLU. In
+/// [`Precision::Bf16`] the GEMM weights are converted once, here; every
+/// GEMM and the attention take bf16 inputs (the hardware's bf16 units),
+/// while the residual stream, the layer norms and the classifier stay fp32
+/// — PyTorch autocast's split, without its per-call weight casts. Build it after training: it holds a snapshot
+/// of the weights (a bf16 copy; in fp32 the live tensors themselves).
+#[derive(Debug)]
+pub struct RrtScorer {
+    layers: Vec<ScorerLayer>,
+    classifier_w: Tensor,
+    classifier_b: Tensor,
+    /// `[1, s², d]`: position + query / reference segment embedding.
+    bias_src: Tensor,
+    bias_tgt: Tensor,
+    /// `[1, 1, d]`.
+    cls: Tensor,
+    sep: Tensor,
+    heads: i64,
+    s: i64,
+    precision: crate::precision::Precision,
+    /// Kind of the residual stream between the GEMMs.
+    stream: Kind,
+}
+
+impl Rrt {
+    /// The inference scorer of this RRT for `s × s` token grids.
+    pub fn scorer(&self, s: i64, precision: crate::precision::Precision) -> RrtScorer {
+        tch::no_grad(|| {
+            let kind = precision.kind();
+            // GEMM weights in `kind`; the residual stream, its layer norms
+            // and the token biases stay fp32 (measured on the benchmark: an
+            // all-bf16 stream is 15 % faster but moves the logits 30 % more).
+            let stream = Kind::Float;
+            let c = |t: &Tensor| t.detach().to_kind(kind);
+            let cs = |t: &Tensor| t.detach().to_kind(stream);
+            let d = self.cfg.d_model;
+            let device = self.seg_encoder.device();
+            let pos = sine_position_encoding(d, s, s, device).transpose(0, 1); // [n, d]
+            let seg = |id: i64| self.seg_encoder.get(id).view([1, 1, d]);
+            let ln = |n: &nn::LayerNorm| {
+                (
+                    cs(n.ws.as_ref().expect("layer norm has a weight")),
+                    cs(n.bs.as_ref().expect("layer norm has a bias")),
+                )
+            };
+            let lin = |l: &nn::Linear| (c(&l.ws), c(l.bs.as_ref().expect("linear has a bias")));
+            let layers = self
+                .layers
+                .iter()
+                .map(|l| {
+                    let (out_w, out_b) = lin(&l.self_attn.out_proj);
+                    let (l1_w, l1_b) = lin(&l.linear1);
+                    let (l2_w, l2_b) = lin(&l.linear2);
+                    let (n1_w, n1_b) = ln(&l.norm1);
+                    let (n2_w, n2_b) = ln(&l.norm2);
+                    ScorerLayer {
+                        in_w: c(&l.self_attn.in_proj_weight),
+                        in_b: c(&l.self_attn.in_proj_bias),
+                        out_w,
+                        out_b,
+                        l1_w,
+                        l1_b,
+                        l2_w,
+                        l2_b,
+                        n1_w,
+                        n1_b,
+                        n2_w,
+                        n2_b,
+                    }
+                })
+                .collect();
+            RrtScorer {
+                layers,
+                classifier_w: self.classifier.ws.detach(),
+                classifier_b: self
+                    .classifier
+                    .bs
+                    .as_ref()
+                    .expect("classifier has a bias")
+                    .detach(),
+                bias_src: (&pos + seg(SEG_QUERY)).to_kind(stream),
+                bias_tgt: (&pos + seg(SEG_REFERENCE)).to_kind(stream),
+                cls: cs(&seg(SEG_CLS)),
+                sep: cs(&seg(SEG_SEP)),
+                stream,
+                heads: self.cfg.heads,
+                s,
+                precision,
+            }
+        })
+    }
+}
+
+impl RrtScorer {
+    /// The precision it computes in.
+    pub fn precision(&self) -> crate::precision::Precision {
+        self.precision
+    }
+
+    /// Match logits `[B]` (fp32) of query tokens `src` and reference
+    /// tokens `tgt`, both `[B, d, s, s]` in any float kind (converted here);
+    /// `epe`: the epipolar-plane angles as in [`Rrt::forward`].
+    pub fn score(&self, src: &Tensor, tgt: &Tensor, epe: Option<(&Tensor, &Tensor)>) -> Tensor {
+        tch::no_grad(|| self.score_inner(src, tgt, epe))
+    }
+
+    /// [`RrtScorer::score`] on token sequences: `src`, `tgt` `[B, s², d]`
+    /// (row-major cells, the layout of an index's local tokens).
+    pub fn score_tokens(
+        &self,
+        src: &Tensor,
+        tgt: &Tensor,
+        epe: Option<(&Tensor, &Tensor)>,
+    ) -> Tensor {
+        tch::no_grad(|| self.score_seq(src, tgt, epe))
+    }
+
+    fn score_inner(&self, src: &Tensor, tgt: &Tensor, epe: Option<(&Tensor, &Tensor)>) -> Tensor {
+        let (_, _, h, w) = src.size4().expect("src is [B, d, s, s]");
+        assert_eq!(
+            (h, w),
+            (self.s, self.s),
+            "the scorer was built for {0}×{0} grids",
+            self.s
+        );
+        let seq = |t: &Tensor| t.flatten(2, 3).transpose(1, 2);
+        self.score_seq(&seq(src), &seq(tgt), epe)
+    }
+
+    fn score_seq(&self, src: &Tensor, tgt: &Tensor, epe: Option<(&Tensor, &Tensor)>) -> Tensor {
+        let (b, n, d) = src.size3().expect("src is [B, s², d]");
+        assert_eq!(
+            n,
+            self.s * self.s,
+            "the scorer was built for {0}×{0} grids",
+            self.s
+        );
+        let (kind, stream) = (self.precision.kind(), self.stream);
+        let tokens = |t: &Tensor, bias: &Tensor, angles: Option<&Tensor>| {
+            let mut x = t.to_kind(stream) + bias; // [B, n, d]
+            if let Some(a) = angles {
+                x += epipolar_encoding(a, d).to_kind(stream);
+            }
+            x
+        };
+        let xs = tokens(src, &self.bias_src, epe.map(|e| e.0));
+        let xt = tokens(tgt, &self.bias_tgt, epe.map(|e| e.1));
+        let mut x = Tensor::cat(
+            &[
+                self.cls.expand([b, 1, d], false),
+                xs,
+                self.sep.expand([b, 1, d], false),
+                xt,
+            ],
+            1,
+        );
+        let l = x.size()[1];
+        let heads = self.heads;
+        let dh = d / heads;
+        for ly in &self.layers {
+            let qkv = x
+                .to_kind(kind)
+                .linear(&ly.in_w, Some(&ly.in_b))
+                .view([b, l, 3, heads, dh])
+                .permute([2, 0, 3, 1, 4]); // [3, B, H, L, dh]
+            let a = Tensor::scaled_dot_product_attention(
+                &qkv.get(0),
+                &qkv.get(1),
+                &qkv.get(2),
+                None::<Tensor>,
+                0.0,
+                false,
+                None,
+                false,
+            ) // [B, H, L, dh]
+            .transpose(1, 2)
+            .reshape([b, l, d])
+            .to_kind(kind)
+            .linear(&ly.out_w, Some(&ly.out_b));
+            x = (a + &x).layer_norm([d], Some(&ly.n1_w), Some(&ly.n1_b), LN_EPS, true);
+            let f = x
+                .to_kind(kind)
+                .linear(&ly.l1_w, Some(&ly.l1_b))
+                .relu_()
+                .linear(&ly.l2_w, Some(&ly.l2_b));
+            x = (f + &x).layer_norm([d], Some(&ly.n2_w), Some(&ly.n2_b), LN_EPS, true);
+        }
+        x.select(1, 0)
+            .to_kind(Kind::Float)
+            .linear(&self.classifier_w, Some(&self.classifier_b))
+            .view([b])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::precision::Precision;
+    use tch::Device;
+
+    fn rrt() -> (nn::VarStore, Rrt) {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let r = Rrt::new(&vs.root() / "matcher", RrtConfig::paper());
+        (vs, r)
+    }
+
+    fn pairs(b: i64) -> (Tensor, Tensor, Tensor, Tensor) {
+        let o = (Kind::Float, Device::Cpu);
+        (
+            Tensor::randn([b, 128, 7, 7], o),
+            Tensor::randn([b, 128, 7, 7], o),
+            Tensor::rand([b, 49], o) * std::f64::consts::PI,
+            Tensor::rand([b, 49], o) * std::f64::consts::PI,
+        )
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn fp32_scorer_is_the_forward_pass() {
+        let (_vs, r) = rrt();
+        let (s, t, a1, a2) = pairs(5);
+        let sc = r.scorer(7, Precision::Fp32);
+        let want = tch::no_grad(|| r.forward(&s, &t, None, None).logits);
+        let got = sc.score(&s, &t, None);
+        assert_eq!(got.size(), [5]);
+        assert!(max_diff(&want, &got) < 1e-4, "{want} vs {got}");
+        let want = tch::no_grad(|| r.forward(&s, &t, Some((&a1, &a2)), None).logits);
+        let got = sc.score(&s, &t, Some((&a1, &a2)));
+        assert!(max_diff(&want, &got) < 1e-4, "{want} vs {got}");
+        // The order of the pair matters (query and reference segments).
+        let swapped = sc.score(&t, &s, None);
+        assert!(max_diff(&swapped, &got) > 1e-3);
+    }
+
+    #[test]
+    fn bf16_scorer_is_close_to_fp32_and_returns_fp32() {
+        let (_vs, r) = rrt();
+        let (s, t, _, _) = pairs(16);
+        let f = r.scorer(7, Precision::Fp32).score(&s, &t, None);
+        let b = r.scorer(7, Precision::Bf16).score(&s, &t, None);
+        assert_eq!(b.kind(), Kind::Float);
+        let err = max_diff(&f, &b);
+        // bf16 keeps 8 bits of mantissa: on this random model (logits
+        // spread ≈ 0.2) the logits move by a few hundredths, not more, and
+        // keep their order across pairs; a wrong weight or layout in the
+        // bf16 path moves them by O(1).
+        let corr = f64::try_from(Tensor::stack(&[&f, &b], 0).corrcoef().get(0).get(1)).unwrap();
+        assert!(err < 0.1, "err {err}");
+        assert!(corr > 0.9, "correlation {corr}");
+        assert!(err > 0.0);
     }
 }

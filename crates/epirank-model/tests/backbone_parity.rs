@@ -55,17 +55,22 @@ fn lite0_small_input_matches_pytorch() {
     check("lite0 small logits", &logits, get(&fx, "small_logits"));
 }
 
-#[test]
-fn lite0_chelsea_matches_pytorch() {
-    let fx = lite0_fixture();
-    let (_vs, model) = pretrained_lite0(Lite0Tap::Blocks);
-    // [224,224,3] u8 → [1,3,224,224] in [0,1], as the script's `normalise`.
-    let rgb = get(&fx, "chelsea_rgb")
+/// The fixture's photo, normalised: [224,224,3] u8 → [1,3,224,224] in
+/// [0,1], as the script's `normalise`, then Lite0's mean and std.
+fn chelsea_input(fx: &std::collections::HashMap<String, Tensor>) -> Tensor {
+    let rgb = get(fx, "chelsea_rgb")
         .permute([2, 0, 1])
         .unsqueeze(0)
         .to_kind(Kind::Float)
         / 255.0;
-    let x = normalize(&rgb, LITE0_MEAN, LITE0_STD);
+    normalize(&rgb, LITE0_MEAN, LITE0_STD)
+}
+
+#[test]
+fn lite0_chelsea_matches_pytorch() {
+    let fx = lite0_fixture();
+    let (_vs, model) = pretrained_lite0(Lite0Tap::Blocks);
+    let x = chelsea_input(&fx);
     let maps = tch::no_grad(|| model.maps(&x, false));
     assert_eq!(maps.blocks.size(), [1, 320, 7, 7]);
     assert_eq!(maps.head.size(), [1, 1280, 7, 7]);
@@ -83,6 +88,37 @@ fn lite0_chelsea_matches_pytorch() {
     );
     let logits = tch::no_grad(|| model.classify(&x, false));
     check("lite0 chelsea logits", &logits, get(&fx, "chelsea_logits"));
+}
+
+/// The fused inference path (BatchNorm folded, channels-last; issue #13)
+/// against PyTorch and against the plain eval forward, for both taps and on
+/// a non-square size whose stride-2 convolutions pad asymmetrically.
+#[test]
+fn lite0_fused_matches_pytorch_and_the_eval_forward() {
+    let fx = lite0_fixture();
+    let x = chelsea_input(&fx);
+    for (tap, want) in [
+        (Lite0Tap::Blocks, "chelsea_blocks"),
+        (Lite0Tap::Head, "chelsea_head"),
+    ] {
+        let (_vs, model) = pretrained_lite0(tap);
+        let fused = model.fused();
+        let got = fused.forward(&x);
+        check(&format!("fused {tap:?}"), &got, get(&fx, want));
+        assert!(got.is_contiguous());
+        // Another size, a batch of two different images.
+        let y = Tensor::cat(
+            &[
+                x.narrow(2, 0, 200).narrow(3, 0, 168),
+                x.narrow(2, 24, 200).narrow(3, 56, 168),
+            ],
+            0,
+        );
+        let plain = tch::no_grad(|| model.forward_t(&y, false));
+        let f = fused.forward(&y);
+        assert_eq!(f.size(), plain.size());
+        check(&format!("fused {tap:?} 200×168"), &f, &plain);
+    }
 }
 
 #[test]

@@ -77,7 +77,7 @@ impl Kernel {
 }
 
 #[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, acc: f32) -> f32 {
+pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, acc: f32) -> f32 {
     if FMA {
         a.mul_add(b, acc)
     } else {
@@ -203,7 +203,7 @@ pub(crate) fn check_descriptors(what: &'static str, desc: &[f32], dim: usize) ->
     if dim == 0 {
         return Err(RetrievalError::ZeroDim);
     }
-    if desc.len() % dim != 0 {
+    if !desc.len().is_multiple_of(dim) {
         return Err(RetrievalError::RaggedDescriptors {
             what,
             len: desc.len(),

@@ -36,6 +36,7 @@
 
 pub mod error;
 pub mod kernel;
+pub mod knn;
 pub mod merge;
 pub mod metrics;
 pub mod ranks;
@@ -43,6 +44,7 @@ pub mod store;
 
 pub use error::{Result, RetrievalError};
 pub use kernel::{dot, similarity_matrix, Kernel};
+pub use knn::PackedGallery;
 pub use merge::{merge_reranked, merge_reranked_scored, rank_by_scores};
 pub use metrics::{
     average_precision, per_category, pr_curve, r_at_1_by_overlap, BinRecall, CategoryMetrics,

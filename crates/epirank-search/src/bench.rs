@@ -9,6 +9,8 @@ use std::time::Instant;
 use anyhow::Result;
 use epirank_data::manifest::ManifestRecord;
 use epirank_model::model::{ModelConfig, RetrievalModel, EMBED_DIM};
+use epirank_model::precision::Precision;
+use epirank_model::rrt::{Rrt, RrtConfig};
 use epirank_train::evaluate::Score;
 use tch::{Device, Kind, Tensor};
 
@@ -22,6 +24,7 @@ pub struct SearchBench {
     pub queries: usize,
     pub k: usize,
     pub rerank_k: usize,
+    pub precision: Precision,
     pub threads: i32,
     /// Global top-K only.
     pub global_ms: f64,
@@ -73,6 +76,7 @@ pub fn bench_search(
     queries: usize,
     k: usize,
     rerank_k: usize,
+    precision: Precision,
     seed: i64,
 ) -> Result<SearchBench> {
     tch::manual_seed(seed);
@@ -100,10 +104,7 @@ pub fn bench_search(
             })
         })
         .collect::<Result<_>>()?;
-    let rr = Reranker {
-        model: &model,
-        score: Score::Logit,
-    };
+    let rr = Reranker::new(&model, Score::Logit, precision);
     let opt = SearchOptions { k, rerank_k };
     let time = |rerank: bool| -> Result<f64> {
         // One untimed query first (allocations, thread pools).
@@ -121,6 +122,7 @@ pub fn bench_search(
         queries,
         k,
         rerank_k,
+        precision,
         threads: tch::get_num_threads(),
         global_ms: time(false)?,
         rerank_ms: time(true)?,
@@ -137,9 +139,13 @@ pub struct KnnBench {
     pub ef_construction: usize,
     pub ef_search: usize,
     pub threads: usize,
-    /// Exact scan, queries in blocks of 64: ms per query.
+    /// Validating and packing the index for exact search (once), seconds.
+    pub pack_s: f64,
+    /// Exact search of all the queries at once (blocks of 64): median ms.
+    pub exact_batch_ms: f64,
+    /// The same per query.
     pub exact_ms: f64,
-    /// Building the HNSW graph, seconds.
+    /// Building the HNSW graph, seconds (NaN: not measured).
     pub build_s: f64,
     /// HNSW search (candidates rescored exactly): ms per query.
     pub ann_ms: f64,
@@ -177,6 +183,45 @@ fn clustered(n: usize, dim: usize, noise: f32, seed: u64) -> Vec<f32> {
     out
 }
 
+/// Timed repeats of the exact search.
+const EXACT_REPEATS: usize = 5;
+
+/// Writes what `benches/knn_faiss.py` needs to search the same data:
+/// `base.f32` (`n × dim`) and `queries.f32` (`q × dim`), little-endian f32
+/// row-major; `exact.i64` (`q × k`) the exact top `k` found here, best first;
+/// `meta.json` the sizes.
+fn save_knn(
+    dir: &std::path::Path,
+    base: &[f32],
+    qs: &[Query],
+    exact: &[Vec<crate::search::Hit>],
+    dim: usize,
+    k: usize,
+) -> Result<()> {
+    use anyhow::Context as _;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let f32s = |v: &mut dyn Iterator<Item = f32>| v.flat_map(f32::to_le_bytes).collect::<Vec<u8>>();
+    let write = |name: &str, bytes: Vec<u8>| -> Result<()> {
+        epirank_fs::write_atomic(&dir.join(name), &bytes)
+            .with_context(|| format!("writing {}", dir.join(name).display()))
+    };
+    write("base.f32", f32s(&mut base.iter().copied()))?;
+    write(
+        "queries.f32",
+        f32s(&mut qs.iter().flat_map(|q| q.global.iter().copied())),
+    )?;
+    write(
+        "exact.i64",
+        exact
+            .iter()
+            .flat_map(|r| r.iter().map(|h| h.index as i64))
+            .flat_map(i64::to_le_bytes)
+            .collect(),
+    )?;
+    let meta = serde_json::json!({"n": base.len() / dim, "dim": dim, "queries": qs.len(), "k": k});
+    write("meta.json", serde_json::to_vec_pretty(&meta)?)
+}
+
 /// Times exact and HNSW search of `queries` queries (views of the indexed
 /// clusters not in the index) over `n` clustered descriptors.
 pub fn bench_knn(
@@ -184,6 +229,8 @@ pub fn bench_knn(
     queries: usize,
     k: usize,
     p: &crate::ann::AnnParams,
+    save: Option<&std::path::Path>,
+    approximate: bool,
 ) -> Result<KnnBench> {
     let dim = EMBED_DIM as usize;
     if queries * 5 > n {
@@ -193,7 +240,7 @@ pub fn bench_knn(
     // The first view of each of the first `queries` clusters queries; the
     // index holds every other descriptor (so each query has its cluster's
     // four other views there).
-    let is_query = |i: usize| i % 5 == 0 && i / 5 < queries;
+    let is_query = |i: usize| i.is_multiple_of(5) && i / 5 < queries;
     let qs: Vec<Query> = (0..queries)
         .map(|c| Query {
             name: format!("q{c}"),
@@ -210,26 +257,45 @@ pub fn bench_knn(
     let mut index = synthetic_index(global, dim, None, 7, "synthetic")?;
     let opt = SearchOptions { k, rerank_k: 0 };
     let t0 = Instant::now();
+    index.packed()?;
+    let pack_s = t0.elapsed().as_secs_f64();
+    // One untimed search, then the median of `EXACT_REPEATS`.
     let exact = search(&index, &qs, None, &opt)?;
-    let exact_ms = t0.elapsed().as_secs_f64() * 1e3 / queries as f64;
-    let t0 = Instant::now();
-    index.build_ann(p);
-    let build_s = t0.elapsed().as_secs_f64();
-    let t0 = Instant::now();
-    let approx: Vec<Vec<crate::search::Hit>> = qs
-        .iter()
-        .map(|q| search(&index, std::slice::from_ref(q), None, &opt).map(|mut r| r.remove(0)))
-        .collect::<Result<_>>()?;
-    let ann_ms = t0.elapsed().as_secs_f64() * 1e3 / queries as f64;
-    let recall = exact
-        .iter()
-        .zip(&approx)
-        .map(|(e, a)| {
-            let want: std::collections::HashSet<usize> = e.iter().map(|h| h.index).collect();
-            a.iter().filter(|h| want.contains(&h.index)).count() as f64 / e.len().max(1) as f64
-        })
-        .sum::<f64>()
-        / queries as f64;
+    let mut times = Vec::with_capacity(EXACT_REPEATS);
+    for _ in 0..EXACT_REPEATS {
+        let t0 = Instant::now();
+        let again = search(&index, &qs, None, &opt)?;
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        debug_assert_eq!(again, exact);
+    }
+    let exact_batch_ms = median(times);
+    let exact_ms = exact_batch_ms / queries as f64;
+    if let Some(dir) = save {
+        save_knn(dir, &index.global, &qs, &exact, dim, k)?;
+    }
+    let (build_s, ann_ms, recall) = if approximate {
+        let t0 = Instant::now();
+        index.build_ann(p);
+        let build_s = t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        let approx: Vec<Vec<crate::search::Hit>> = qs
+            .iter()
+            .map(|q| search(&index, std::slice::from_ref(q), None, &opt).map(|mut r| r.remove(0)))
+            .collect::<Result<_>>()?;
+        let ann_ms = t0.elapsed().as_secs_f64() * 1e3 / queries as f64;
+        let recall = exact
+            .iter()
+            .zip(&approx)
+            .map(|(e, a)| {
+                let want: std::collections::HashSet<usize> = e.iter().map(|h| h.index).collect();
+                a.iter().filter(|h| want.contains(&h.index)).count() as f64 / e.len().max(1) as f64
+            })
+            .sum::<f64>()
+            / queries as f64;
+        (build_s, ann_ms, recall)
+    } else {
+        (f64::NAN, f64::NAN, f64::NAN)
+    };
     Ok(KnnBench {
         n,
         dim,
@@ -238,6 +304,8 @@ pub fn bench_knn(
         ef_construction: p.ef_construction,
         ef_search: p.ef_search,
         threads: rayon::current_num_threads(),
+        pack_s,
+        exact_batch_ms,
         exact_ms,
         build_s,
         ann_ms,
@@ -245,8 +313,126 @@ pub fn bench_knn(
     })
 }
 
+/// The RRT's reranking of `pairs` query–candidate pairs: median ms of a
+/// batch and the rate it reaches.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RerankBench {
+    pub pairs: usize,
+    pub precision: Precision,
+    pub threads: i32,
+    /// Median milliseconds per batch of `pairs`.
+    pub ms: f64,
+    /// Every timed batch, ms.
+    pub all_ms: Vec<f64>,
+    /// Arithmetic of one batch (multiply–adds × 2), GFLOP.
+    pub gflop: f64,
+    /// `gflop / (ms / 1000)`.
+    pub gflops: f64,
+}
+
+/// Floating-point operations of one RRT pair (multiply–adds × 2): per
+/// layer the QKV, output and two feed-forward projections of `L = 2s² + 2`
+/// tokens and the two attention products; the classifier is negligible.
+pub fn rrt_flop_per_pair(cfg: &RrtConfig, s: i64) -> f64 {
+    let l = (2 * s * s + 2) as f64;
+    let d = cfg.d_model as f64;
+    let ff = cfg.ff as f64;
+    let per_layer = 2.0 * l * d * (3.0 * d) // QKV
+        + 2.0 * l * d * d // output projection
+        + 2.0 * 2.0 * l * d * ff // feed-forward, two GEMMs
+        + 2.0 * 2.0 * l * l * d; // Q·Kᵀ and P·V over all heads
+    per_layer * cfg.layers as f64
+}
+
+fn median_of(all: &[f64]) -> f64 {
+    median(all.to_vec())
+}
+
+/// Times the RRT scorer ([`epirank_model::rrt::RrtScorer`], the path
+/// `search --rerank` and every reranking evaluation take) on `pairs`
+/// random 7×7×128 token-map pairs with the paper's RRT (random weights):
+/// `warmup` untimed batches, then the median of `iters`.
+pub fn bench_rerank(
+    pairs: usize,
+    precision: Precision,
+    warmup: usize,
+    iters: usize,
+    device: Device,
+) -> Result<RerankBench> {
+    tch::manual_seed(0);
+    let vs = tch::nn::VarStore::new(device);
+    let cfg = RrtConfig::paper();
+    let rrt = Rrt::new(&vs.root() / "matcher", cfg);
+    let s = 7;
+    let scorer = rrt.scorer(s, precision);
+    let o = (Kind::Float, device);
+    // One query against `pairs` candidates, as in search.
+    let q = Tensor::randn([1, cfg.d_model, s, s], o).expand([pairs as i64, -1, -1, -1], false);
+    let c = Tensor::randn([pairs as i64, cfg.d_model, s, s], o);
+    let mut all_ms = Vec::with_capacity(iters);
+    for i in 0..warmup + iters {
+        let t0 = Instant::now();
+        let l = scorer.score(&q, &c, None);
+        // Reading the logits back is part of every rerank.
+        let v = Vec::<f32>::try_from(&l.to_device(Device::Cpu))?;
+        if !v.iter().all(|x| x.is_finite()) {
+            anyhow::bail!("the RRT gave a non-finite logit in {precision}");
+        }
+        if i >= warmup {
+            all_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let ms = median_of(&all_ms);
+    let gflop = rrt_flop_per_pair(&cfg, s) * pairs as f64 / 1e9;
+    Ok(RerankBench {
+        pairs,
+        precision,
+        threads: tch::get_num_threads(),
+        ms,
+        all_ms,
+        gflop,
+        gflops: gflop / (ms / 1e3),
+    })
+}
+
+/// The GEMM rate libtorch reaches on this machine: a `size`² × `size`²
+/// matmul in `precision`, median of `iters` after one warm-up, GFLOP/s.
+pub fn gemm_peak(size: i64, precision: Precision, iters: usize, device: Device) -> Result<f64> {
+    tch::manual_seed(0);
+    let o = (precision.kind(), device);
+    let a = Tensor::randn([size, size], o);
+    let b = Tensor::randn([size, size], o);
+    let mut t = Vec::with_capacity(iters);
+    for i in 0..=iters {
+        let t0 = Instant::now();
+        let c = a.matmul(&b);
+        let _ = c.sum(Kind::Float).double_value(&[]);
+        if i > 0 {
+            t.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    Ok(2.0 * (size as f64).powi(3) / median_of(&t) / 1e9)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn rerank_bench_counts_the_paper_s_arithmetic() {
+        // 424 MFLOP per pair for the paper's RRT on 7×7 grids (issue #13).
+        let f = super::rrt_flop_per_pair(&epirank_model::rrt::RrtConfig::paper(), 7);
+        assert!((f / 1e6 - 423.936).abs() < 1e-3, "{f}");
+        let b = super::bench_rerank(
+            3,
+            epirank_model::precision::Precision::Fp32,
+            0,
+            2,
+            tch::Device::Cpu,
+        )
+        .unwrap();
+        assert_eq!((b.pairs, b.all_ms.len()), (3, 2));
+        assert!(b.ms > 0.0 && (b.gflop - 3.0 * f / 1e9).abs() < 1e-9);
+    }
+
     #[test]
     fn knn_bench_recall_is_high_on_a_small_index() {
         let p = crate::ann::AnnParams {
@@ -254,13 +440,14 @@ mod tests {
             ef_search: 100,
             seed: 0,
         };
-        let b = super::bench_knn(2000, 20, 10, &p).unwrap();
+        let b = super::bench_knn(2000, 20, 10, &p, None, true).unwrap();
         assert!(b.recall > 0.9 && b.recall <= 1.0, "{}", b.recall);
     }
 
     #[test]
     fn bench_runs_on_a_small_index() {
-        let b = super::bench_search(40, 2, 5, 3, 0).unwrap();
+        let b =
+            super::bench_search(40, 2, 5, 3, epirank_model::precision::Precision::Fp32, 0).unwrap();
         assert_eq!((b.n, b.k, b.rerank_k), (40, 5, 3));
         assert!(b.global_ms > 0.0 && b.rerank_ms > b.global_ms);
     }

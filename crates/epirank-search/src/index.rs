@@ -480,9 +480,23 @@ pub struct Index {
     /// The HNSW graph of the global descriptors, once [`Index::build_ann`]
     /// made it: search then takes its candidates from the graph.
     pub(crate) ann: Option<crate::ann::Ann>,
+    /// `global` validated and packed for exact search, on the first exact
+    /// search (so `global` must not change after it).
+    exact: std::sync::OnceLock<epirank_retrieval::PackedGallery>,
 }
 
 impl Index {
+    /// The global descriptors packed for exact search (validated and packed
+    /// on the first call).
+    pub fn packed(&self) -> Result<&epirank_retrieval::PackedGallery> {
+        if let Some(p) = self.exact.get() {
+            return Ok(p);
+        }
+        let p = epirank_retrieval::PackedGallery::new(&self.global, self.info.dim)
+            .with_context(|| format!("{}: global descriptors", self.dir.display()))?;
+        Ok(self.exact.get_or_init(|| p))
+    }
+
     /// Loads the index folder `dir`, checking every segment against
     /// `index.json`.
     pub fn open(dir: &Path) -> Result<Self> {
@@ -539,6 +553,7 @@ impl Index {
             local,
             by_path,
             ann: None,
+            exact: std::sync::OnceLock::new(),
         })
     }
 
@@ -574,6 +589,7 @@ impl Index {
             local,
             by_path,
             ann: None,
+            exact: std::sync::OnceLock::new(),
         })
     }
 

@@ -27,6 +27,7 @@ use base64::Engine as _;
 use epirank_data::pipeline::{decode_rgb, test_plan};
 use epirank_geometry::{epipolar_guides, fundamental, Camera, GuideRule};
 use epirank_model::model::RetrievalModel;
+use epirank_model::precision::Precision;
 use epirank_model::rrt::HeadReduction;
 use image::{imageops::FilterType, Rgb, RgbImage};
 use tch::{Device, Kind, Tensor};
@@ -416,10 +417,7 @@ pub fn index_and_report(
         .iter()
         .map(|&i| Query::from_index(&index, i, index.records[i].path.clone()))
         .collect();
-    let rr = Reranker {
-        model: &ex.model,
-        score,
-    };
+    let rr = Reranker::new(&ex.model, score, Precision::Fp32);
     let opt = SearchOptions {
         k: rerank_k.max(8),
         rerank_k,

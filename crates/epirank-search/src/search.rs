@@ -20,7 +20,8 @@ use anyhow::{bail, Context, Result};
 use epirank_data::pipeline::{LoadJob, Loader, OnError};
 use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
 use epirank_model::model::RetrievalModel;
-use epirank_retrieval::kernel::similarity_matrix;
+use epirank_model::precision::Precision;
+use epirank_model::rrt::RrtScorer;
 use epirank_train::evaluate::Score;
 use epirank_train::extract::Extractor;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -108,6 +109,20 @@ pub struct Reranker<'a> {
     /// A model with the index's local head (the one the index was made with).
     pub model: &'a RetrievalModel,
     pub score: Score,
+    /// Its RRT's inference path, in the chosen precision.
+    pub scorer: RrtScorer,
+}
+
+impl<'a> Reranker<'a> {
+    /// Reranks with `model`'s RRT in `precision`, scoring by `score`.
+    pub fn new(model: &'a RetrievalModel, score: Score, precision: Precision) -> Self {
+        let scorer = model.matcher.scorer(model.config.grid(), precision);
+        Self {
+            model,
+            score,
+            scorer,
+        }
+    }
 }
 
 /// How many results, how many of them reranked.
@@ -130,29 +145,9 @@ pub struct Hit {
     pub rerank: Option<f32>,
 }
 
-/// The top `n` of `scores` by (score desc, index asc), `exclude` left out.
-fn top_n(scores: &[f32], n: usize, exclude: Option<usize>) -> Result<Vec<u32>> {
-    if let Some(i) = scores.iter().position(|s| !s.is_finite()) {
-        bail!("global similarity {i} is not finite: the index or the query is damaged");
-    }
-    let mut ix: Vec<u32> = (0..scores.len() as u32)
-        .filter(|&j| Some(j as usize) != exclude)
-        .collect();
-    let by = |a: &u32, b: &u32| {
-        scores[*b as usize]
-            .total_cmp(&scores[*a as usize])
-            .then(a.cmp(b))
-    };
-    if n < ix.len() {
-        ix.select_nth_unstable_by(n, by);
-        ix.truncate(n);
-    }
-    ix.sort_by(by);
-    Ok(ix)
-}
-
-/// Queries scored per similarity block.
-const BLOCK: usize = 64;
+/// Queries per pass over the index: each pass streams the packed index
+/// once and keeps `BLOCK × depth` candidates.
+const BLOCK: usize = 1024;
 
 /// Searches `index` for every query (module docs).
 pub fn search(
@@ -180,8 +175,6 @@ pub fn search(
         (None, _) => None,
     };
     let dim = index.info.dim;
-    let s = index.info.grid as i64;
-    let n = index.len();
     let depth = if reranker.is_some() {
         opt.k.max(opt.rerank_k)
     } else {
@@ -204,19 +197,25 @@ pub fn search(
             }
             q.extend_from_slice(&query.global);
         }
-        // Exact: one blocked scan of the whole index for the block.
-        let sims = match &index.ann {
-            None => similarity_matrix(&q, &index.global, dim)?,
-            Some(_) => Vec::new(),
+        // Exact: one pass over the packed index for the whole block.
+        let mut exact = match &index.ann {
+            None => {
+                let excl: Vec<Option<usize>> = block.iter().map(|q| q.in_index).collect();
+                index
+                    .packed()?
+                    .top_k(&q, depth, &excl)
+                    .context("the query descriptors")?
+                    .into_iter()
+            }
+            Some(_) => Vec::new().into_iter(),
         };
-        for (b, query) in block.iter().enumerate() {
+        for query in block {
             let (top, global): (Vec<u32>, Vec<f32>) = match &index.ann {
-                None => {
-                    let row = &sims[b * n..(b + 1) * n];
-                    let top = top_n(row, depth, query.in_index)?;
-                    let g = top.iter().map(|&j| row[j as usize]).collect();
-                    (top, g)
-                }
+                None => exact
+                    .next()
+                    .expect("one result per query")
+                    .into_iter()
+                    .unzip(),
                 Some(ann) => {
                     if depth > ann.ef_search() {
                         bail!(
@@ -255,7 +254,7 @@ pub fn search(
                 let ql = query.local.as_ref().with_context(|| {
                     format!("query {}: no local tokens to rerank with", query.name)
                 })?;
-                let scores = rerank_scores(rr, ql, local, &top[..m], s)?;
+                let scores = rerank_scores(rr, ql, local, &top[..m])?;
                 for (h, logit) in hits[..m].iter_mut().zip(scores) {
                     let v = match rr.score {
                         Score::Logit => logit as f64,
@@ -283,46 +282,22 @@ pub fn search(
 
 /// The RRT's match logits of the query tokens `ql` `[s², d]` against the
 /// index's candidates `cand`.
-fn rerank_scores(
-    rr: &Reranker,
-    ql: &Tensor,
-    local: &Tensor,
-    cand: &[u32],
-    s: i64,
-) -> Result<Vec<f32>> {
+fn rerank_scores(rr: &Reranker, ql: &Tensor, local: &Tensor, cand: &[u32]) -> Result<Vec<f32>> {
     if cand.is_empty() {
         return Ok(Vec::new());
     }
     let device = rr.model.vs.device();
     let ix: Vec<i64> = cand.iter().map(|&j| j as i64).collect();
     let k = ix.len() as i64;
-    // [m, s², d] → [m, d, s, s], the layout of the local head's map.
-    let grid = |t: Tensor| -> Tensor {
-        let d = t.size()[2];
-        t.view([-1, s, s, d]).permute([0, 3, 1, 2]).contiguous()
-    };
-    let c = grid(local.index_select(0, &Tensor::from_slice(&ix))).to_device(device);
-    let q = grid(ql.unsqueeze(0))
-        .to_device(device)
-        .expand([k, -1, -1, -1], false);
-    let logits = tch::no_grad(|| rr.model.matcher.forward(&q, &c, None, None).logits);
+    // Token sequences [m, s², d], the index's layout.
+    let c = local
+        .index_select(0, &Tensor::from_slice(&ix))
+        .to_device(device);
+    let q = ql.unsqueeze(0).to_device(device).expand([k, -1, -1], false);
+    let logits = rr.scorer.score_tokens(&q, &c, None);
     let v = Vec::<f32>::try_from(&logits.to_device(Device::Cpu))?;
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
         bail!("the RRT's logit for candidate {} is not finite", cand[i]);
     }
     Ok(v)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn top_n_breaks_ties_by_index_and_excludes() {
-        let s = [0.5, 0.9, 0.5, 0.1, 0.9];
-        assert_eq!(top_n(&s, 3, None).unwrap(), [1, 4, 0]);
-        assert_eq!(top_n(&s, 3, Some(1)).unwrap(), [4, 0, 2]);
-        assert_eq!(top_n(&s, 10, Some(4)).unwrap(), [1, 0, 2, 3]);
-        assert!(top_n(&[0.0, f32::NAN], 1, None).is_err());
-    }
 }

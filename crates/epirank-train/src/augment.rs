@@ -295,6 +295,7 @@ fn extract_view(
         .collect::<Result<Vec<_>>>()?;
     let device = model.vs.device();
     let mut maps = Vec::new();
+    let forward = crate::cache::frozen_backbone(model);
     for batch in Loader::start(jobs, size, norm, 32, 2, OnError::Fail) {
         let batch = batch?;
         for (&i, s) in batch.indices.iter().zip(&batch.samples) {
@@ -317,7 +318,7 @@ fn extract_view(
         let x = Tensor::from_slice(&px)
             .view([batch.samples.len() as i64, 3, size as i64, size as i64])
             .to_device(device);
-        maps.push(tch::no_grad(|| model.features(&x, false)));
+        maps.push(forward(&x));
         bar.inc(batch.samples.len() as u64);
     }
     Ok(Tensor::cat(&maps, 0))

@@ -79,6 +79,97 @@ pub fn rrt_step(batch: usize, warmup: usize, iters: usize, device: Device) -> Re
     Ok(StepTimes { batch, ms, all_ms })
 }
 
+/// [`extract_rate`]'s result.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExtractTimes {
+    pub images: usize,
+    pub batch: usize,
+    /// Median images/s end to end (decode, resize, crop, forward, heads),
+    /// fused backbone.
+    pub fused_per_s: f64,
+    /// The same through the plain eval forward.
+    pub plain_per_s: f64,
+    /// `fused_per_s / plain_per_s`.
+    pub ratio: f64,
+    /// Largest difference between the two paths' global descriptors.
+    pub max_diff: f64,
+}
+
+/// Times the pretrained extraction of the first `limit` images of
+/// `manifest` end to end through the fused backbone and through the plain
+/// eval forward, alternated `repeats` times (after one untimed pass each),
+/// and compares the descriptors the two give.
+pub fn extract_rate(
+    manifest: &std::path::Path,
+    limit: usize,
+    batch: usize,
+    repeats: usize,
+    device: Device,
+) -> Result<ExtractTimes> {
+    use epirank_data::pipeline::{Loader, OnError};
+    let m = epirank_data::manifest::Manifest::read(manifest, None)?;
+    let n = limit.min(m.len());
+    if n == 0 || batch == 0 || repeats == 0 {
+        anyhow::bail!("nothing to time: --limit, --batch and --repeats must be at least 1 and the manifest not empty");
+    }
+    let mut ex = crate::extract::Extractor::new("pretrained", 224, device)?;
+    let norm = ex.normalization();
+    let run = |ex: &crate::extract::Extractor| -> Result<(f64, Tensor)> {
+        let jobs = (0..n)
+            .map(|i| crate::cache::load_job(&m, i, false, None))
+            .collect::<Result<Vec<_>>>()?;
+        let t0 = Instant::now();
+        let mut out = Vec::new();
+        for b in Loader::start(jobs, 224, norm, batch, 2, OnError::Fail) {
+            let b = b?;
+            let px: Vec<f32> = b
+                .samples
+                .iter()
+                .flat_map(|s| s.pixels.iter().copied())
+                .collect();
+            let x = Tensor::from_slice(&px)
+                .view([b.samples.len() as i64, 3, 224, 224])
+                .to_device(device);
+            out.push(ex.embed(&x).0.to_device(Device::Cpu));
+        }
+        Ok((n as f64 / t0.elapsed().as_secs_f64(), Tensor::cat(&out, 0)))
+    };
+    let (mut fused, mut plain) = (Vec::new(), Vec::new());
+    let mut last = (None, None);
+    for r in 0..=repeats {
+        for on in [true, false] {
+            ex.set_fused(on);
+            let (rate, g) = run(&ex)?;
+            if r > 0 {
+                if on {
+                    fused.push(rate)
+                } else {
+                    plain.push(rate)
+                }
+            }
+            if on {
+                last.0 = Some(g)
+            } else {
+                last.1 = Some(g)
+            }
+        }
+    }
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (f, p) = (med(fused), med(plain));
+    let (a, b) = (last.0.expect("ran"), last.1.expect("ran"));
+    Ok(ExtractTimes {
+        images: n,
+        batch,
+        fused_per_s: f,
+        plain_per_s: p,
+        ratio: f / p,
+        max_diff: (a - b).abs().max().double_value(&[]),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

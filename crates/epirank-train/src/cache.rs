@@ -186,6 +186,17 @@ pub fn finetuned_test_cache(
     }
 }
 
+/// The eval-mode backbone of `model` as it is now: the fused inference path
+/// where the backbone has one (Lite0; within 1e-6 of the plain forward and
+/// 2.5× faster, README "Performance"), else the plain eval forward.
+pub(crate) fn frozen_backbone(model: &RetrievalModel) -> impl Fn(&Tensor) -> Tensor + '_ {
+    let fused = model.backbone.fused();
+    move |x| match &fused {
+        Some(f) => f.forward(x),
+        None => tch::no_grad(|| model.features(x, false)),
+    }
+}
+
 /// Backbone maps `[N, C, s, s]` of every image of `manifest` under the
 /// test-time transform through `model`'s backbone (the finetuned rows'
 /// evaluation), as a [`FeatureCache`].
@@ -207,6 +218,7 @@ pub fn backbone_cache(
     );
     bar.set_prefix(label.to_string());
     let mut maps = Vec::new();
+    let forward = frozen_backbone(model);
     for batch in Loader::start(jobs, size, norm, 32, 2, OnError::Fail) {
         let batch = batch?;
         let px: Vec<f32> = batch
@@ -217,7 +229,7 @@ pub fn backbone_cache(
         let x = Tensor::from_slice(&px)
             .view([batch.samples.len() as i64, 3, size as i64, size as i64])
             .to_device(device);
-        maps.push(tch::no_grad(|| model.features(&x, false)));
+        maps.push(forward(&x));
         bar.inc(batch.samples.len() as u64);
     }
     bar.finish_and_clear();

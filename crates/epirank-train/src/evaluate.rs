@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use epirank_geometry::GuideRule;
 use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
 use epirank_model::model::RetrievalModel;
+use epirank_model::precision::Precision;
 use epirank_model::rrt::HeadReduction;
 use epirank_retrieval::{
     merge_reranked_scored, rank_by_scores, ranking_ranks, Metrics, QueryRanks,
@@ -165,7 +166,44 @@ pub fn rescore<'g>(
     epe: impl Into<Epe<'g>>,
     seed: u64,
 ) -> Result<Rescored> {
-    let epe = epe.into();
+    let r = Rescoring {
+        k,
+        queries,
+        epe: epe.into(),
+        seed,
+        precision: Precision::Fp32,
+    };
+    rescore_with(model, cache, global, &r)
+}
+
+/// What [`rescore_with`] does: the top `k` of the first `queries` items
+/// (`None`: all), the EPE's geometry, the seed of its random `F`s, and the
+/// RRT's precision.
+#[derive(Clone, Copy)]
+pub struct Rescoring<'g> {
+    pub k: usize,
+    pub queries: Option<usize>,
+    pub epe: Epe<'g>,
+    pub seed: u64,
+    pub precision: Precision,
+}
+
+/// [`rescore`] in any precision: the RRT runs through its inference scorer
+/// ([`epirank_model::rrt::RrtScorer`]), as `search --rerank` does.
+pub fn rescore_with(
+    model: &RetrievalModel,
+    cache: &FeatureCache,
+    global: &Tensor,
+    r: &Rescoring,
+) -> Result<Rescored> {
+    let Rescoring {
+        k,
+        queries,
+        epe,
+        seed,
+        precision,
+    } = *r;
+    let scorer = model.matcher.scorer(cache.s as i64, precision);
     let device = cache.maps.device();
     let n = cache.len();
     let nq = queries.unwrap_or(n).min(n);
@@ -216,12 +254,7 @@ pub fn rescore<'g>(
                 Some(epe_batch_of(&c1, &c2, &fs, cache.s, &mut rng, device)?)
             }
         };
-        let logits = tch::no_grad(|| {
-            model
-                .matcher
-                .forward(&src, &cand, epe.as_ref().map(|(x, y)| (x, y)), None)
-                .logits
-        });
+        let logits = scorer.score(&src, &cand, epe.as_ref().map(|(x, y)| (x, y)));
         let l = Vec::<f32>::try_from(&logits.to_device(Device::Cpu))?;
         out.top.push(
             top.iter()

@@ -34,6 +34,9 @@ use crate::output::{emit, write_atomic};
 
 /// Images per resumable chunk (the default of [`ExtractConfig::chunk`]).
 pub const CHUNK: usize = 256;
+/// Environment variable that, set to `1`, makes extraction use the plain
+/// eval forward instead of the fused backbone.
+pub const PLAIN_ENV: &str = "EPIRANK_EXTRACT_PLAIN";
 /// Batches decoded ahead of the network.
 const QUEUE: usize = 2;
 
@@ -114,6 +117,9 @@ pub struct Extractor {
     pub pretrained: bool,
     /// Identifies the model in stores.
     pub model_hash: String,
+    /// The backbone's fused inference path (Lite0: BatchNorm folded,
+    /// channels-last), built from `model` once its weights are loaded.
+    fused: Option<epirank_model::backbone::lite0::Lite0Fused>,
 }
 
 impl Extractor {
@@ -132,11 +138,7 @@ impl Extractor {
                 BackboneKind::ResNet50 => "layer4".into(),
             };
             let model_hash = format!("pretrained-lite0-{tap}-{}", &sha256_file(&w)?[..16]);
-            Ok(Self {
-                model,
-                pretrained: true,
-                model_hash,
-            })
+            Ok(Self::with_fused(model, true, model_hash))
         } else if let Some(w) = spec.strip_prefix("resnet50:") {
             let w = PathBuf::from(w);
             let config = ModelConfig {
@@ -147,11 +149,7 @@ impl Extractor {
             let mut model = RetrievalModel::new(config, device);
             model.load_backbone(&w)?;
             let model_hash = format!("pretrained-resnet50-{}", &sha256_file(&w)?[..16]);
-            Ok(Self {
-                model,
-                pretrained: true,
-                model_hash,
-            })
+            Ok(Self::with_fused(model, true, model_hash))
         } else {
             let p = PathBuf::from(spec);
             let mut model = if crate::shipped::is_shipped(&p) {
@@ -162,15 +160,35 @@ impl Extractor {
             if model.config.image_size != size {
                 model.config.image_size = size; // heads are size-agnostic; s follows the input
             }
-            Ok(Self {
-                model,
-                pretrained: false,
-                model_hash: sha256_file(&p)?,
-            })
+            let hash = sha256_file(&p)?;
+            Ok(Self::with_fused(model, false, hash))
         }
     }
 
     /// The pipeline normalisation this backbone expects.
+    fn with_fused(model: RetrievalModel, pretrained: bool, model_hash: String) -> Self {
+        // `EPIRANK_EXTRACT_PLAIN=1` keeps the unfused eval forward (for
+        // `benches/perf.sh`, which compares the two paths' speed and output).
+        let plain = std::env::var_os(PLAIN_ENV).is_some_and(|v| v == "1");
+        let fused = if plain { None } else { model.backbone.fused() };
+        Self {
+            model,
+            pretrained,
+            model_hash,
+            fused,
+        }
+    }
+
+    /// Turns the fused backbone path on or off (`bench extract` times
+    /// both).
+    pub fn set_fused(&mut self, on: bool) {
+        self.fused = if on {
+            self.model.backbone.fused()
+        } else {
+            None
+        };
+    }
+
     pub fn normalization(&self) -> Normalization {
         normalization(self.model.config.backbone)
     }
@@ -178,7 +196,10 @@ impl Extractor {
     /// Normalised images `[B, 3, S, S]` → (global `[B, D]`, local `[B, s², C]`).
     pub fn embed(&self, x: &Tensor) -> (Tensor, Tensor) {
         tch::no_grad(|| {
-            let fmap = self.model.features(x, false);
+            let fmap = match &self.fused {
+                Some(f) => f.forward(x),
+                None => self.model.features(x, false),
+            };
             let e = if self.pretrained {
                 pretrained_embedding(&fmap)
             } else {

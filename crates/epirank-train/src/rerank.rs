@@ -344,7 +344,10 @@ impl<'a> RerankTask<'a> {
         if self.cfg.stage != Stage::Frozen {
             bail!("augmented views are for the frozen stage (the finetune stage augments in the loop)");
         }
-        if aug.len() % n != 0 || aug.is_empty() || aug.labels[..n] != self.cache.labels[..] {
+        if !aug.len().is_multiple_of(n)
+            || aug.is_empty()
+            || aug.labels[..n] != self.cache.labels[..]
+        {
             bail!(
                 "the augmentation cache holds {} maps, not a whole number of views of the {n} training images",
                 aug.len()

@@ -103,6 +103,26 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
         "{out}"
     );
 
+    // `bench extract`: the fused backbone and the plain eval forward give
+    // the same descriptors (issue #13's 1e-4).
+    let b: Value = serde_json::from_str(&ok(&[
+        "bench",
+        "extract",
+        "--manifest",
+        s(&test),
+        "--limit",
+        "6",
+        "--batch",
+        "4",
+        "--repeats",
+        "1",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(b["images"], 6);
+    assert!(b["max_diff"].as_f64().unwrap() < 1e-4, "{b}");
+    assert!(b["fused_per_s"].as_f64().unwrap() > 0.0, "{b}");
+
     // The global ranking of every query over the whole index is eval's of
     // the same model, and train rerank's.
     let metrics = json(&r.join("metrics.json"));
@@ -163,6 +183,35 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
         first[4]["rerank"].is_number() && first[5]["rerank"].is_null(),
         "{first}"
     );
+    // The same in bf16: the same five candidates reranked, each logit
+    // within bf16's rounding of fp32's; an unknown precision is refused.
+    let res16 = d.join("rerank-bf16.jsonl");
+    let mut a16: Vec<&str> = args.to_vec();
+    let at = a16.len() - 1;
+    a16[at] = s(&res16);
+    a16.extend(["--precision", "bf16"]);
+    let out16 = ok(&a16);
+    assert!(out16.contains("bf16"), "{out16}");
+    for (a, b) in lines(&res).iter().zip(lines(&res16)) {
+        let top = |q: &Value| -> std::collections::BTreeMap<String, f64> {
+            q["ranked"].as_array().unwrap()[..5]
+                .iter()
+                .map(|h| (h["path"].to_string(), h["rerank"].as_f64().unwrap()))
+                .collect()
+        };
+        let (ta, tb) = (top(a), top(&b));
+        assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
+        for (k, v) in &ta {
+            assert!(
+                (v - tb[k]).abs() < 0.1 * v.abs().max(1.0),
+                "{k}: {v} vs {}",
+                tb[k]
+            );
+        }
+    }
+    a16[at + 2] = "fp16";
+    let err = fails(&a16);
+    assert!(err.contains("use fp32 or bf16"), "{err}");
     // An existing results file is kept unless --force.
     assert!(fails(&args).contains("--force"));
     check_report(d, &ix, &test, &model);

@@ -389,3 +389,150 @@ impl Lite0 {
         self.logits(&self.head_map(&blocks, train), train)
     }
 }
+
+/// `x` with channels-last strides (NHWC memory, NCHW shape): the layout in
+/// which libtorch's CPU convolutions (oneDNN) run fastest, depthwise ones
+/// most of all.
+pub fn channels_last(x: &Tensor) -> Tensor {
+    x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// A convolution with its BatchNorm folded in (eval statistics), weights in
+/// channels-last layout, optional ReLU6.
+#[derive(Debug)]
+struct FusedConv {
+    w: Tensor,
+    b: Tensor,
+    kernel: i64,
+    stride: i64,
+    groups: i64,
+    relu6: bool,
+}
+
+impl FusedConv {
+    fn new(conv: &SameConv, bn: &nn::BatchNorm, groups: i64, relu6: bool) -> Self {
+        let w = &conv.conv.ws;
+        let scale = bn.ws.as_ref().expect("BN weight") / (&bn.running_var + BN_EPS_LITE).sqrt();
+        let shift = bn.bs.as_ref().expect("BN bias") - &bn.running_mean * &scale;
+        FusedConv {
+            w: channels_last(&(w * scale.view([-1, 1, 1, 1]))),
+            b: shift,
+            kernel: conv.kernel,
+            stride: conv.stride,
+            groups,
+            relu6,
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let (h, w) = match x.size().as_slice() {
+            [.., h, w] => (*h, *w),
+            _ => unreachable!("conv inputs are [B, C, H, W]"),
+        };
+        let pad = |size: i64| {
+            let out = (size + self.stride - 1) / self.stride;
+            let total = ((out - 1) * self.stride + self.kernel - size).max(0);
+            (total / 2, total - total / 2)
+        };
+        let ((top, bottom), (left, right)) = (pad(h), pad(w));
+        let mut y = if top == bottom && left == right {
+            // Symmetric: the convolution pads by itself.
+            x.conv2d(
+                &self.w,
+                Some(&self.b),
+                [self.stride],
+                [top, left],
+                [1],
+                self.groups,
+            )
+        } else {
+            x.constant_pad_nd([left, right, top, bottom]).conv2d(
+                &self.w,
+                Some(&self.b),
+                [self.stride],
+                [0],
+                [1],
+                self.groups,
+            )
+        };
+        if self.relu6 {
+            let _ = y.relu6_();
+        }
+        y
+    }
+}
+
+/// One MBConv block with its BatchNorms folded.
+#[derive(Debug)]
+struct FusedBlock {
+    expand: Option<FusedConv>,
+    depthwise: FusedConv,
+    project: FusedConv,
+    skip: bool,
+}
+
+/// Lite0's inference path (issue #13): every BatchNorm folded into its
+/// convolution with the running statistics, weights and activations in
+/// channels-last layout, ReLU6 in place — the function of
+/// [`Lite0::forward_t`] with `train = false` (a test holds the two within
+/// 1e-4) in fewer, faster kernels. It holds a snapshot of the weights: build
+/// it after loading them, for frozen extraction only.
+#[derive(Debug)]
+pub struct Lite0Fused {
+    stem: FusedConv,
+    blocks: Vec<FusedBlock>,
+    head: FusedConv,
+    tap: Lite0Tap,
+}
+
+impl Lite0 {
+    /// The inference path of these weights ([`Lite0Fused`]).
+    pub fn fused(&self) -> Lite0Fused {
+        tch::no_grad(|| Lite0Fused {
+            stem: FusedConv::new(&self.stem, &self.bn0, 1, true),
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| {
+                    let mid = b.depthwise.conv.ws.size()[0];
+                    FusedBlock {
+                        expand: b
+                            .expand
+                            .as_ref()
+                            .map(|(c, n)| FusedConv::new(c, n, 1, true)),
+                        depthwise: FusedConv::new(&b.depthwise, &b.bn1, mid, true),
+                        project: FusedConv::new(&b.project, &b.bn2, 1, false),
+                        skip: b.skip,
+                    }
+                })
+                .collect(),
+            head: FusedConv::new(&self.head, &self.bn1, 1, true),
+            tap: self.tap,
+        })
+    }
+}
+
+impl Lite0Fused {
+    /// x: `[B, 3, H, W]` → the tap's map, as [`Lite0::forward_t`] in eval
+    /// mode (returned contiguous in the usual NCHW layout).
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let mut y = self.stem.forward(&channels_last(x));
+            for b in &self.blocks {
+                let mut z = match &b.expand {
+                    Some(e) => e.forward(&y),
+                    None => y.shallow_clone(),
+                };
+                z = b.project.forward(&b.depthwise.forward(&z));
+                if b.skip {
+                    z += &y;
+                }
+                y = z;
+            }
+            if self.tap == Lite0Tap::Head {
+                y = self.head.forward(&y);
+            }
+            y.contiguous()
+        })
+    }
+}

@@ -109,6 +109,15 @@ impl Backbone {
         }
     }
 
+    /// The fused inference path of these weights where there is one
+    /// (Lite0: [`lite0::Lite0Fused`]); `None` for ResNet-50.
+    pub fn fused(&self) -> Option<lite0::Lite0Fused> {
+        match self {
+            Backbone::ResNet50(_) => None,
+            Backbone::Lite0(m) => Some(m.fused()),
+        }
+    }
+
     /// x: [B, 3, H, W] → ImageNet logits [B, 1000], for checking pretrained weights.
     pub fn classify(&self, x: &Tensor, train: bool) -> Tensor {
         match self {

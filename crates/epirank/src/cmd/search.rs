@@ -12,6 +12,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use epirank_data::manifest::Manifest;
 use epirank_geometry::Camera;
+use epirank_model::precision::Precision;
 use epirank_search::{
     embed_queries, search, write_report, Index, Query, ReportQuery, ReportSpec, Reranker,
     SearchOptions,
@@ -63,6 +64,13 @@ pub struct SearchArgs {
     /// w of the fused score (implies --score fused).
     #[arg(long, requires = "rerank")]
     fusion_w: Option<f64>,
+    /// The RRT's arithmetic, fp32 or bf16. Default: bf16 for the fused score
+    /// where the device computes bf16 natively (AVX-512 BF16 / AMX, CUDA) —
+    /// on the benchmark it moves fused R@1 and mAP by under 0.1 point at
+    /// 3× the speed — and fp32 for the logit score, whose R@1 bf16 moved
+    /// by 0.4 (README, "Performance").
+    #[arg(long, requires = "rerank")]
+    precision: Option<Precision>,
     /// Results file (JSONL).
     #[arg(long)]
     out: PathBuf,
@@ -240,9 +248,12 @@ pub fn run(a: SearchArgs) -> Result<()> {
             None => embedded.next().expect("one embedding per fresh query"),
         })
         .collect();
-    let rr = reranker.as_ref().map(|(ex, score)| Reranker {
-        model: &ex.model,
-        score: *score,
+    let rr = reranker.as_ref().map(|(ex, score)| {
+        let precision = a.precision.unwrap_or(match score {
+            Score::Fused { .. } => Precision::fast_for(device),
+            Score::Logit => Precision::Fp32,
+        });
+        Reranker::new(&ex.model, *score, precision)
     });
     let opt = SearchOptions {
         k: a.k,
@@ -308,13 +319,14 @@ pub fn run(a: SearchArgs) -> Result<()> {
     }
     let how = match &rr {
         Some(r) => format!(
-            ", the top {} reranked by {} ({})",
+            ", the top {} reranked by {} ({}, {})",
             opt.rerank_k,
             index.info.model,
             match r.score {
                 Score::Logit => "logit".to_string(),
                 Score::Fused { w } => format!("fused, w {w}"),
-            }
+            },
+            r.scorer.precision()
         ),
         None => String::new(),
     };
