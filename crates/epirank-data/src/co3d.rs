@@ -130,13 +130,33 @@ pub fn to_jgz<T: Serialize>(value: &T) -> std::result::Result<Vec<u8>, std::io::
     enc.finish()
 }
 
-/// Reads a gzip-compressed JSON file (`*.jgz`).
+/// The most a `*.jgz` file may inflate to: 4 GiB, several times CO3Dv2's
+/// largest annotation file, so a gzip bomb cannot exhaust memory.
+pub const JGZ_LIMIT: u64 = 4 << 30;
+
+/// Reads a gzip-compressed JSON file (`*.jgz`), inflating at most
+/// [`JGZ_LIMIT`] bytes.
 pub fn read_jgz<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    read_jgz_limited(path, JGZ_LIMIT)
+}
+
+/// [`read_jgz`] with another inflation limit (bytes): a file that inflates
+/// beyond it is an error naming the file and the limit.
+pub fn read_jgz_limited<T: DeserializeOwned>(path: &Path, limit: u64) -> Result<T> {
     let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
     let mut text = Vec::new();
-    GzDecoder::new(file).read_to_end(&mut text).map_err(|e| {
-        DataError::format(path, format!("not a valid gzip file ({e}); regenerate it"))
-    })?;
+    GzDecoder::new(file)
+        .take(limit.saturating_add(1))
+        .read_to_end(&mut text)
+        .map_err(|e| {
+            DataError::format(path, format!("not a valid gzip file ({e}); regenerate it"))
+        })?;
+    if text.len() as u64 > limit {
+        return Err(DataError::format(
+            path,
+            format!("inflates beyond the limit of {limit} bytes: not an annotation file"),
+        ));
+    }
     serde_json::from_slice(&text).map_err(|source| DataError::Json {
         path: path.to_path_buf(),
         source,

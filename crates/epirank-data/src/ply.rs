@@ -115,7 +115,10 @@ pub fn decode_ply_points(bytes: &[u8]) -> std::result::Result<Vec<[f64; 3]>, Str
             .ok_or(format!("vertex has no '{name}' property"))
     };
     let (ix, iy, iz) = (index("x")?, index("y")?, index("z")?);
-    let mut points = Vec::with_capacity(n);
+    // The header's count sizes nothing: every vertex needs at least one
+    // byte of body (ASCII: two), so capacity is bounded by the file.
+    let body_len = bytes.len().saturating_sub(body);
+    let mut points = Vec::with_capacity(n.min(body_len / 2));
     match format.as_deref() {
         Some("binary_little_endian") => {
             let offsets: Vec<usize> = props
@@ -131,10 +134,11 @@ pub fn decode_ply_points(bytes: &[u8]) -> std::result::Result<Vec<[f64; 3]>, Str
                 .map(|(ty, _)| scalar_size(ty).unwrap_or(0))
                 .sum();
             let data = &bytes[body..];
-            if data.len() < n * stride {
+            let need = n.checked_mul(stride);
+            if need.is_none_or(|need| data.len() < need) {
                 return Err(format!(
-                    "truncated: {n} vertices need {} bytes, found {}",
-                    n * stride,
+                    "truncated: {n} vertices of {stride} bytes need {}, found {} bytes",
+                    need.map_or("more than memory holds".into(), |b| b.to_string()),
                     data.len()
                 ));
             }
