@@ -9,6 +9,9 @@
 //! `cargo test --release -p epirank-data --test fuzz -- --ignored`
 //! (`EPIRANK_FUZZ_CASES`, default 20,000 per target).
 
+#[path = "../../fuzz_support.rs"]
+mod fuzz_support;
+
 use std::io::Write;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
@@ -51,24 +54,6 @@ fn frame_annotations() -> Vec<u8> {
         .unwrap()
         .path();
     std::fs::read(cat.join("frame_annotations.jgz")).unwrap()
-}
-
-/// Cases per target: a few hundred in CI, `EPIRANK_FUZZ_CASES` (default
-/// 20,000) in the `--ignored` run.
-fn config(long: bool) -> ProptestConfig {
-    let cases = if long {
-        std::env::var("EPIRANK_FUZZ_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(20_000)
-    } else {
-        256
-    };
-    ProptestConfig {
-        cases,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
 }
 
 /// One edit of a valid file.
@@ -204,7 +189,7 @@ macro_rules! fuzz_targets {
             }
 
             proptest! {
-                #![proptest_config(config(false))]
+                #![proptest_config(fuzz_support::config(false, 256))]
                 #[test]
                 fn short(bytes in prop::collection::vec(any::<u8>(), 0..512), e in edits()) {
                     survives($file, &bytes, $read);
@@ -213,7 +198,7 @@ macro_rules! fuzz_targets {
             }
 
             proptest! {
-                #![proptest_config(config(true))]
+                #![proptest_config(fuzz_support::config(true, 256))]
                 #[test]
                 #[ignore = "the long fuzz run: cargo test --release -p epirank-data --test fuzz -- --ignored"]
                 fn long(bytes in prop::collection::vec(any::<u8>(), 0..4096), e in edits()) {

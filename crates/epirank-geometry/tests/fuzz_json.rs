@@ -6,28 +6,15 @@
 //! run: `cargo test --release -p epirank-geometry --test fuzz_json --
 //! --ignored` (`EPIRANK_FUZZ_CASES`, default 20,000).
 
+#[path = "../../fuzz_support.rs"]
+mod fuzz_support;
+
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use epirank_geometry::{camera_pair_from_json, epipolar_guides, fundamental, GuideRule};
 use proptest::prelude::*;
 
 const PAIR: &str = include_str!("../../../examples/pair.json");
-
-fn config(long: bool) -> ProptestConfig {
-    let cases = if long {
-        std::env::var("EPIRANK_FUZZ_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(20_000)
-    } else {
-        256
-    };
-    ProptestConfig {
-        cases,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
-}
 
 /// Parses `bytes` as pair JSON and, where that works, computes `F` and the
 /// 7×7 guides of the pair: nothing may panic, and a field error names a
@@ -120,7 +107,7 @@ fn edits() -> impl Strategy<Value = Vec<(usize, u8, u8)>> {
 }
 
 proptest! {
-    #![proptest_config(config(false))]
+    #![proptest_config(fuzz_support::config(false, 256))]
     #[test]
     fn pair_json_survives_arbitrary_and_edited_bytes(bytes in prop::collection::vec(any::<u8>(), 0..256), e in edits()) {
         survives(&bytes);
@@ -129,7 +116,7 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(config(true))]
+    #![proptest_config(fuzz_support::config(true, 256))]
     #[test]
     #[ignore = "the long fuzz run: cargo test --release -p epirank-geometry --test fuzz_json -- --ignored"]
     fn pair_json_survives_arbitrary_and_edited_bytes_long(bytes in prop::collection::vec(any::<u8>(), 0..2048), e in edits()) {

@@ -114,6 +114,12 @@ fn linear(vs: nn::Path, i: i64, o: i64) -> nn::Linear {
     )
 }
 
+/// Softmax attention `softmax(q kᵀ / √d_h) v` through libtorch's fused
+/// kernel (no dropout, no mask, no `[B, H, L, L]` scores materialised).
+fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Tensor {
+    Tensor::scaled_dot_product_attention(q, k, v, None::<Tensor>, 0.0, false, None, false)
+}
+
 /// `nn.MultiheadAttention` with packed input projections.
 #[derive(Debug)]
 struct SelfAttention {
@@ -158,17 +164,7 @@ impl SelfAttention {
             let raw = q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt();
             (raw.softmax(-1, Kind::Float).matmul(&v), Some(raw))
         } else {
-            let out = Tensor::scaled_dot_product_attention(
-                &q,
-                &k,
-                &v,
-                None::<Tensor>,
-                0.0,
-                false,
-                None,
-                false,
-            );
-            (out, None)
+            (fused_attention(&q, &k, &v), None)
         };
         let out = out.permute([0, 2, 1, 3]).contiguous().view([b, l, d]);
         (self.out_proj.forward(&out), raw)
@@ -370,8 +366,10 @@ struct ScorerLayer {
 /// [`Precision::Bf16`] the GEMM weights are converted once, here; every
 /// GEMM and the attention take bf16 inputs (the hardware's bf16 units),
 /// while the residual stream, the layer norms and the classifier stay fp32
-/// — PyTorch autocast's split, without its per-call weight casts. Build it after training: it holds a snapshot
-/// of the weights (a bf16 copy; in fp32 the live tensors themselves).
+/// — PyTorch autocast's split, without its per-call weight casts (an
+/// all-bf16 stream, measured on the benchmark, is 15 % faster but moves the
+/// logits 30 % more). Build it after training: it holds a snapshot of the
+/// weights (a bf16 copy; in fp32 the live tensors themselves).
 #[derive(Debug)]
 pub struct RrtScorer {
     layers: Vec<ScorerLayer>,
@@ -386,29 +384,24 @@ pub struct RrtScorer {
     heads: i64,
     s: i64,
     precision: crate::precision::Precision,
-    /// Kind of the residual stream between the GEMMs.
-    stream: Kind,
 }
 
 impl Rrt {
     /// The inference scorer of this RRT for `s × s` token grids.
     pub fn scorer(&self, s: i64, precision: crate::precision::Precision) -> RrtScorer {
         tch::no_grad(|| {
+            // GEMM weights in the scorer's kind; layer norms, token biases
+            // and the classifier stay fp32 like the residual stream.
             let kind = precision.kind();
-            // GEMM weights in `kind`; the residual stream, its layer norms
-            // and the token biases stay fp32 (measured on the benchmark: an
-            // all-bf16 stream is 15 % faster but moves the logits 30 % more).
-            let stream = Kind::Float;
             let c = |t: &Tensor| t.detach().to_kind(kind);
-            let cs = |t: &Tensor| t.detach().to_kind(stream);
             let d = self.cfg.d_model;
             let device = self.seg_encoder.device();
             let pos = sine_position_encoding(d, s, s, device).transpose(0, 1); // [n, d]
             let seg = |id: i64| self.seg_encoder.get(id).view([1, 1, d]);
             let ln = |n: &nn::LayerNorm| {
                 (
-                    cs(n.ws.as_ref().expect("layer norm has a weight")),
-                    cs(n.bs.as_ref().expect("layer norm has a bias")),
+                    n.ws.as_ref().expect("layer norm has a weight").detach(),
+                    n.bs.as_ref().expect("layer norm has a bias").detach(),
                 )
             };
             let lin = |l: &nn::Linear| (c(&l.ws), c(l.bs.as_ref().expect("linear has a bias")));
@@ -446,11 +439,10 @@ impl Rrt {
                     .as_ref()
                     .expect("classifier has a bias")
                     .detach(),
-                bias_src: (&pos + seg(SEG_QUERY)).to_kind(stream),
-                bias_tgt: (&pos + seg(SEG_REFERENCE)).to_kind(stream),
-                cls: cs(&seg(SEG_CLS)),
-                sep: cs(&seg(SEG_SEP)),
-                stream,
+                bias_src: &pos + seg(SEG_QUERY),
+                bias_tgt: &pos + seg(SEG_REFERENCE),
+                cls: seg(SEG_CLS).detach(),
+                sep: seg(SEG_SEP).detach(),
                 heads: self.cfg.heads,
                 s,
                 precision,
@@ -503,11 +495,12 @@ impl RrtScorer {
             "the scorer was built for {0}×{0} grids",
             self.s
         );
-        let (kind, stream) = (self.precision.kind(), self.stream);
+        let kind = self.precision.kind();
+        // The residual stream is fp32; each GEMM's input is cast to `kind`.
         let tokens = |t: &Tensor, bias: &Tensor, angles: Option<&Tensor>| {
-            let mut x = t.to_kind(stream) + bias; // [B, n, d]
+            let mut x = t.to_kind(Kind::Float) + bias; // [B, n, d]
             if let Some(a) = angles {
-                x += epipolar_encoding(a, d).to_kind(stream);
+                x += epipolar_encoding(a, d);
             }
             x
         };
@@ -531,20 +524,10 @@ impl RrtScorer {
                 .linear(&ly.in_w, Some(&ly.in_b))
                 .view([b, l, 3, heads, dh])
                 .permute([2, 0, 3, 1, 4]); // [3, B, H, L, dh]
-            let a = Tensor::scaled_dot_product_attention(
-                &qkv.get(0),
-                &qkv.get(1),
-                &qkv.get(2),
-                None::<Tensor>,
-                0.0,
-                false,
-                None,
-                false,
-            ) // [B, H, L, dh]
-            .transpose(1, 2)
-            .reshape([b, l, d])
-            .to_kind(kind)
-            .linear(&ly.out_w, Some(&ly.out_b));
+            let a = fused_attention(&qkv.get(0), &qkv.get(1), &qkv.get(2)) // [B, H, L, dh]
+                .transpose(1, 2)
+                .reshape([b, l, d])
+                .linear(&ly.out_w, Some(&ly.out_b));
             x = (a + &x).layer_norm([d], Some(&ly.n1_w), Some(&ly.n1_b), LN_EPS, true);
             let f = x
                 .to_kind(kind)
@@ -554,7 +537,6 @@ impl RrtScorer {
             x = (f + &x).layer_norm([d], Some(&ly.n2_w), Some(&ly.n2_b), LN_EPS, true);
         }
         x.select(1, 0)
-            .to_kind(Kind::Float)
             .linear(&self.classifier_w, Some(&self.classifier_b))
             .view([b])
     }

@@ -6,6 +6,9 @@
 //! `cargo test --release -p epirank-model --test fuzz_checkpoint --
 //! --ignored` (`EPIRANK_FUZZ_CASES`, default 20,000).
 
+#[path = "../../fuzz_support.rs"]
+mod fuzz_support;
+
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 
@@ -48,22 +51,6 @@ fn check(p: &Path) {
     }
 }
 
-fn config(long: bool) -> ProptestConfig {
-    let cases = if long {
-        std::env::var("EPIRANK_FUZZ_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(20_000)
-    } else {
-        128
-    };
-    ProptestConfig {
-        cases,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
-}
-
 fn case(random: &[u8], at: usize, byte: u8) {
     survives(random);
     let mut b = valid();
@@ -75,7 +62,7 @@ fn case(random: &[u8], at: usize, byte: u8) {
 }
 
 proptest! {
-    #![proptest_config(config(false))]
+    #![proptest_config(fuzz_support::config(false, 128))]
     #[test]
     fn checkpoints_survive_arbitrary_and_mutated_bytes(random in prop::collection::vec(any::<u8>(), 0..256), at in any::<usize>(), byte in any::<u8>()) {
         case(&random, at, byte);
@@ -83,7 +70,7 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(config(true))]
+    #![proptest_config(fuzz_support::config(true, 128))]
     #[test]
     #[ignore = "the long fuzz run: cargo test --release -p epirank-model --test fuzz_checkpoint -- --ignored"]
     fn checkpoints_survive_arbitrary_and_mutated_bytes_long(random in prop::collection::vec(any::<u8>(), 0..2048), at in any::<usize>(), byte in any::<u8>()) {
@@ -93,15 +80,7 @@ proptest! {
 
 /// The valid checkpoint with its JSON header rewritten by `edit`.
 fn with_header(edit: impl Fn(&str) -> String) -> Vec<u8> {
-    let bytes = valid();
-    let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header = std::str::from_utf8(&bytes[8..8 + len]).unwrap().to_string();
-    let new = edit(&header);
-    assert_ne!(new, header, "the edit must change the header");
-    let mut out = (new.len() as u64).to_le_bytes().to_vec();
-    out.extend_from_slice(new.as_bytes());
-    out.extend_from_slice(&bytes[8 + len..]);
-    out
+    fuzz_support::rewrite_safetensors_header(&valid(), edit)
 }
 
 #[test]

@@ -77,7 +77,7 @@ impl Kernel {
 }
 
 #[inline(always)]
-pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, acc: f32) -> f32 {
+fn madd<const FMA: bool>(a: f32, b: f32, acc: f32) -> f32 {
     if FMA {
         a.mul_add(b, acc)
     } else {
@@ -127,7 +127,7 @@ pub(crate) fn pack_panels(desc: &[f32], n: usize, dim: usize, width: usize) -> V
 
 /// Register-tile product of one `MR`-query panel and one `NR`-item panel.
 #[inline(always)]
-fn micro<const FMA: bool>(a: &[f32], b: &[f32]) -> [[f32; NR]; MR] {
+pub(crate) fn micro<const FMA: bool>(a: &[f32], b: &[f32]) -> [[f32; NR]; MR] {
     let mut acc = [[0.0f32; NR]; MR];
     for (ad, bd) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
         for (row, &x) in acc.iter_mut().zip(ad) {

@@ -22,7 +22,7 @@ use std::collections::BinaryHeap;
 use rayon::prelude::*;
 
 use crate::error::Result;
-use crate::kernel::{check_descriptors, madd, pack_panels, Kernel, MR, NR};
+use crate::kernel::{check_descriptors, micro, pack_panels, Kernel, MR, NR};
 
 /// Gallery panels per chunk: 64 × 16 items × 128 floats = 512 KiB at
 /// d = 128, within a core's L2.
@@ -258,14 +258,7 @@ struct Chunk<'a> {
 fn chunk_generic<const FMA: bool>(c: &Chunk, heaps: &mut [TopK]) {
     for (qp, a) in c.qpack.chunks_exact(c.dim * MR).enumerate() {
         for (gp, b) in c.gchunk.chunks_exact(c.dim * NR).enumerate() {
-            let mut acc = [[0.0f32; NR]; MR];
-            for (ad, bd) in a.chunks_exact(MR).zip(b.chunks_exact(NR)) {
-                for (row, &x) in acc.iter_mut().zip(ad) {
-                    for (s, &y) in row.iter_mut().zip(bd) {
-                        *s = madd::<FMA>(x, y, *s);
-                    }
-                }
-            }
+            let acc = micro::<FMA>(a, b);
             let g0 = c.first + gp * NR;
             let lanes = NR.min(c.n.saturating_sub(g0));
             for (i, row) in acc.iter().enumerate() {

@@ -5,6 +5,9 @@
 //! `cargo test --release -p epirank-retrieval --test fuzz_store -- --ignored`
 //! (`EPIRANK_FUZZ_CASES`, default 20,000).
 
+#[path = "../../fuzz_support.rs"]
+mod fuzz_support;
+
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use epirank_retrieval::store::{
@@ -49,33 +52,9 @@ fn survives(store: &[u8], sidecar: &str) {
     }
 }
 
-fn cases(long: bool) -> ProptestConfig {
-    let n = if long {
-        std::env::var("EPIRANK_FUZZ_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(20_000)
-    } else {
-        256
-    };
-    ProptestConfig {
-        cases: n,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
-}
-
-/// The valid store with its JSON header rewritten: `edit` replaces the
-/// header text (offsets, shape, dtype lies); the body stays.
+/// The valid store with its JSON header rewritten by `edit`.
 fn with_header(edit: impl Fn(&str) -> String) -> Vec<u8> {
-    let (bytes, _) = valid();
-    let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header = std::str::from_utf8(&bytes[8..8 + len]).unwrap();
-    let new = edit(header);
-    let mut out = (new.len() as u64).to_le_bytes().to_vec();
-    out.extend_from_slice(new.as_bytes());
-    out.extend_from_slice(&bytes[8 + len..]);
-    out
+    fuzz_support::rewrite_safetensors_header(&valid().0, edit)
 }
 
 fn check(long: bool) -> impl Strategy<Value = (Vec<u8>, usize, u8, Vec<u8>)> {
@@ -109,7 +88,7 @@ fn run_case(random: &[u8], at: usize, byte: u8, side_noise: &[u8]) {
 }
 
 proptest! {
-    #![proptest_config(cases(false))]
+    #![proptest_config(fuzz_support::config(false, 256))]
     #[test]
     fn stores_survive_arbitrary_and_mutated_bytes((random, at, byte, noise) in check(false)) {
         run_case(&random, at, byte, &noise);
@@ -117,7 +96,7 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(cases(true))]
+    #![proptest_config(fuzz_support::config(true, 256))]
     #[test]
     #[ignore = "the long fuzz run: cargo test --release -p epirank-retrieval --test fuzz_store -- --ignored"]
     fn stores_survive_arbitrary_and_mutated_bytes_long((random, at, byte, noise) in check(true)) {

@@ -11,6 +11,7 @@ use epirank_data::manifest::ManifestRecord;
 use epirank_model::model::{ModelConfig, RetrievalModel, EMBED_DIM};
 use epirank_model::precision::Precision;
 use epirank_model::rrt::{Rrt, RrtConfig};
+use epirank_train::bench::median;
 use epirank_train::evaluate::Score;
 use tch::{Device, Kind, Tensor};
 
@@ -30,11 +31,6 @@ pub struct SearchBench {
     pub global_ms: f64,
     /// Global top-K, then the RRT on the top `rerank_k`.
     pub rerank_ms: f64,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 /// An in-memory index of `global` (`[n, dim]`) and optional `local`
@@ -141,7 +137,7 @@ pub struct KnnBench {
     pub threads: usize,
     /// Validating and packing the index for exact search (once), seconds.
     pub pack_s: f64,
-    /// Exact search of all the queries at once (blocks of 64): median ms.
+    /// Exact search of all the queries at once (blocks of up to 1,024): median ms.
     pub exact_batch_ms: f64,
     /// The same per query.
     pub exact_ms: f64,
@@ -344,10 +340,6 @@ pub fn rrt_flop_per_pair(cfg: &RrtConfig, s: i64) -> f64 {
     per_layer * cfg.layers as f64
 }
 
-fn median_of(all: &[f64]) -> f64 {
-    median(all.to_vec())
-}
-
 /// Times the RRT scorer ([`epirank_model::rrt::RrtScorer`], the path
 /// `search --rerank` and every reranking evaluation take) on `pairs`
 /// random 7×7×128 token-map pairs with the paper's RRT (random weights):
@@ -382,7 +374,7 @@ pub fn bench_rerank(
             all_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let ms = median_of(&all_ms);
+    let ms = median(all_ms.clone());
     let gflop = rrt_flop_per_pair(&cfg, s) * pairs as f64 / 1e9;
     Ok(RerankBench {
         pairs,
@@ -411,7 +403,7 @@ pub fn gemm_peak(size: i64, precision: Precision, iters: usize, device: Device) 
             t.push(t0.elapsed().as_secs_f64());
         }
     }
-    Ok(2.0 * (size as f64).powi(3) / median_of(&t) / 1e9)
+    Ok(2.0 * (size as f64).powi(3) / median(t) / 1e9)
 }
 
 #[cfg(test)]

@@ -29,7 +29,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use epirank_data::folder::IMAGE_EXTENSIONS;
 use epirank_data::manifest::{to_jsonl, Manifest, ManifestRecord};
-use epirank_data::pipeline::{LoadJob, Loader, OnError, Sample};
+use epirank_data::pipeline::{LoadJob, Loader, OnError};
+use epirank_train::cache::batch_tensor;
 use epirank_train::extract::Extractor;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
@@ -241,18 +242,6 @@ fn segment_manifest(dir: &Path, name: &str) -> PathBuf {
 
 fn segment_store(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("{name}.safetensors"))
-}
-
-/// Network inputs `[B, 3, S, S]` of loaded samples.
-pub(crate) fn batch_tensor(samples: &[Sample], size: u32, device: Device) -> Tensor {
-    let px: Vec<f32> = samples
-        .iter()
-        .flat_map(|s| s.pixels.iter().copied())
-        .collect();
-    let s = size as i64;
-    Tensor::from_slice(&px)
-        .view([samples.len() as i64, 3, s, s])
-        .to_device(device)
 }
 
 /// Builds or extends the index `cfg.out` (module docs).

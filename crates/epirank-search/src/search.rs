@@ -22,12 +22,13 @@ use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
 use epirank_model::model::RetrievalModel;
 use epirank_model::precision::Precision;
 use epirank_model::rrt::RrtScorer;
+use epirank_train::cache::batch_tensor;
 use epirank_train::evaluate::Score;
 use epirank_train::extract::Extractor;
 use indicatif::{ProgressBar, ProgressStyle};
 use tch::{Device, Tensor};
 
-use crate::index::{batch_tensor, Index};
+use crate::index::Index;
 
 /// One query: its descriptors, and where it sits in the index if it is
 /// one of the index's images.

@@ -310,15 +310,11 @@ fn extract_view(
                 }
             }
         }
-        let px: Vec<f32> = batch
-            .samples
-            .iter()
-            .flat_map(|s| s.pixels.iter().copied())
-            .collect();
-        let x = Tensor::from_slice(&px)
-            .view([batch.samples.len() as i64, 3, size as i64, size as i64])
-            .to_device(device);
-        maps.push(forward(&x));
+        maps.push(forward(&crate::cache::batch_tensor(
+            &batch.samples,
+            size,
+            device,
+        )));
         bar.inc(batch.samples.len() as u64);
     }
     Ok(Tensor::cat(&maps, 0))

@@ -23,6 +23,12 @@ use crate::optim::Optimizer;
 use crate::rerank::{trainable, RerankTask, Stage};
 use crate::run::Task;
 
+/// The median of timings (the upper one of an even count; NaN for none).
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
 /// Timings of [`rrt_step`].
 #[derive(Debug, Clone, Serialize)]
 pub struct StepTimes {
@@ -73,9 +79,7 @@ pub fn rrt_step(batch: usize, warmup: usize, iters: usize, device: Device) -> Re
             all_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let mut sorted = all_ms.clone();
-    sorted.sort_by(f64::total_cmp);
-    let ms = sorted.get(sorted.len() / 2).copied().unwrap_or(f64::NAN);
+    let ms = median(all_ms.clone());
     Ok(StepTimes { batch, ms, all_ms })
 }
 
@@ -121,15 +125,7 @@ pub fn extract_rate(
         let t0 = Instant::now();
         let mut out = Vec::new();
         for b in Loader::start(jobs, 224, norm, batch, 2, OnError::Fail) {
-            let b = b?;
-            let px: Vec<f32> = b
-                .samples
-                .iter()
-                .flat_map(|s| s.pixels.iter().copied())
-                .collect();
-            let x = Tensor::from_slice(&px)
-                .view([b.samples.len() as i64, 3, 224, 224])
-                .to_device(device);
+            let x = crate::cache::batch_tensor(&b?.samples, 224, device);
             out.push(ex.embed(&x).0.to_device(Device::Cpu));
         }
         Ok((n as f64 / t0.elapsed().as_secs_f64(), Tensor::cat(&out, 0)))
@@ -154,11 +150,7 @@ pub fn extract_rate(
             }
         }
     }
-    let med = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (f, p) = (med(fused), med(plain));
+    let (f, p) = (median(fused), median(plain));
     let (a, b) = (last.0.expect("ran"), last.1.expect("ran"));
     Ok(ExtractTimes {
         images: n,

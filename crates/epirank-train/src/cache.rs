@@ -15,7 +15,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use epirank_data::manifest::Manifest;
-use epirank_data::pipeline::{test_plan, LoadJob, Loader, Normalization, OnError};
+use epirank_data::pipeline::{test_plan, LoadJob, Loader, Normalization, OnError, Sample};
 use epirank_geometry::Camera;
 use epirank_model::backbone::BackboneKind;
 use epirank_model::model::RetrievalModel;
@@ -146,6 +146,18 @@ pub(crate) fn instances_of(labels: &[u32]) -> Vec<Vec<usize>> {
     v
 }
 
+/// Network inputs `[B, 3, S, S]` of loaded samples (each `size` px square).
+pub fn batch_tensor(samples: &[Sample], size: u32, device: Device) -> Tensor {
+    let px: Vec<f32> = samples
+        .iter()
+        .flat_map(|s| s.pixels.iter().copied())
+        .collect();
+    let s = size as i64;
+    Tensor::from_slice(&px)
+        .view([samples.len() as i64, 3, s, s])
+        .to_device(device)
+}
+
 /// The load job of record `i` (with its mask in the masked setting).
 pub fn load_job(
     m: &Manifest,
@@ -221,15 +233,7 @@ pub fn backbone_cache(
     let forward = frozen_backbone(model);
     for batch in Loader::start(jobs, size, norm, 32, 2, OnError::Fail) {
         let batch = batch?;
-        let px: Vec<f32> = batch
-            .samples
-            .iter()
-            .flat_map(|s| s.pixels.iter().copied())
-            .collect();
-        let x = Tensor::from_slice(&px)
-            .view([batch.samples.len() as i64, 3, size as i64, size as i64])
-            .to_device(device);
-        maps.push(forward(&x));
+        maps.push(forward(&batch_tensor(&batch.samples, size, device)));
         bar.inc(batch.samples.len() as u64);
     }
     bar.finish_and_clear();

@@ -166,44 +166,10 @@ pub fn rescore<'g>(
     epe: impl Into<Epe<'g>>,
     seed: u64,
 ) -> Result<Rescored> {
-    let r = Rescoring {
-        k,
-        queries,
-        epe: epe.into(),
-        seed,
-        precision: Precision::Fp32,
-    };
-    rescore_with(model, cache, global, &r)
-}
-
-/// What [`rescore_with`] does: the top `k` of the first `queries` items
-/// (`None`: all), the EPE's geometry, the seed of its random `F`s, and the
-/// RRT's precision.
-#[derive(Clone, Copy)]
-pub struct Rescoring<'g> {
-    pub k: usize,
-    pub queries: Option<usize>,
-    pub epe: Epe<'g>,
-    pub seed: u64,
-    pub precision: Precision,
-}
-
-/// [`rescore`] in any precision: the RRT runs through its inference scorer
-/// ([`epirank_model::rrt::RrtScorer`]), as `search --rerank` does.
-pub fn rescore_with(
-    model: &RetrievalModel,
-    cache: &FeatureCache,
-    global: &Tensor,
-    r: &Rescoring,
-) -> Result<Rescored> {
-    let Rescoring {
-        k,
-        queries,
-        epe,
-        seed,
-        precision,
-    } = *r;
-    let scorer = model.matcher.scorer(cache.s as i64, precision);
+    let epe = epe.into();
+    // The inference path `search --rerank` takes, in fp32 so that every
+    // evaluated number stays comparable across machines.
+    let scorer = model.matcher.scorer(cache.s as i64, Precision::Fp32);
     let device = cache.maps.device();
     let n = cache.len();
     let nq = queries.unwrap_or(n).min(n);

@@ -170,13 +170,14 @@ impl Extractor {
         // `EPIRANK_EXTRACT_PLAIN=1` keeps the unfused eval forward (for
         // `benches/perf.sh`, which compares the two paths' speed and output).
         let plain = std::env::var_os(PLAIN_ENV).is_some_and(|v| v == "1");
-        let fused = if plain { None } else { model.backbone.fused() };
-        Self {
+        let mut ex = Self {
             model,
             pretrained,
             model_hash,
-            fused,
-        }
+            fused: None,
+        };
+        ex.set_fused(!plain);
+        ex
     }
 
     /// Turns the fused backbone path on or off (`bench extract` times
@@ -388,15 +389,7 @@ fn extract_chunk(
         if batch.samples.is_empty() {
             continue;
         }
-        let px: Vec<f32> = batch
-            .samples
-            .iter()
-            .flat_map(|s| s.pixels.iter().copied())
-            .collect();
-        let s = args.size as i64;
-        let x = Tensor::from_slice(&px)
-            .view([batch.samples.len() as i64, 3, s, s])
-            .to_device(args.device);
+        let x = crate::cache::batch_tensor(&batch.samples, args.size, args.device);
         let (g, l) = ex.embed(&x);
         globals.push(g.to_device(Device::Cpu));
         if args.local {

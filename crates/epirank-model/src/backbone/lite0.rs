@@ -172,9 +172,7 @@ impl SameConv {
     }
 
     fn pad_1d(&self, size: i64) -> (i64, i64) {
-        let out = (size + self.stride - 1) / self.stride;
-        let total = ((out - 1) * self.stride + self.kernel - size).max(0);
-        (total / 2, total - total / 2)
+        same_padding(size, self.kernel, self.stride)
     }
 
     /// x: [B, Cin, H, W] → [B, Cout, ⌈H/s⌉, ⌈W/s⌉].
@@ -192,6 +190,14 @@ impl SameConv {
                 .forward(&x.constant_pad_nd([left, right, top, bottom]))
         }
     }
+}
+
+/// TensorFlow "SAME" padding of one axis of `size` pixels: (before, after),
+/// the extra pixel after when the total is odd.
+fn same_padding(size: i64, kernel: i64, stride: i64) -> (i64, i64) {
+    let out = (size + stride - 1) / stride;
+    let total = ((out - 1) * stride + kernel - size).max(0);
+    (total / 2, total - total / 2)
 }
 
 fn bn(p: nn::Path, c: i64) -> nn::BatchNorm {
@@ -429,32 +435,25 @@ impl FusedConv {
             [.., h, w] => (*h, *w),
             _ => unreachable!("conv inputs are [B, C, H, W]"),
         };
-        let pad = |size: i64| {
-            let out = (size + self.stride - 1) / self.stride;
-            let total = ((out - 1) * self.stride + self.kernel - size).max(0);
-            (total / 2, total - total / 2)
-        };
-        let ((top, bottom), (left, right)) = (pad(h), pad(w));
-        let mut y = if top == bottom && left == right {
-            // Symmetric: the convolution pads by itself.
-            x.conv2d(
-                &self.w,
-                Some(&self.b),
-                [self.stride],
-                [top, left],
-                [1],
-                self.groups,
-            )
+        let ((top, bottom), (left, right)) = (
+            same_padding(h, self.kernel, self.stride),
+            same_padding(w, self.kernel, self.stride),
+        );
+        // Symmetric padding the convolution does by itself; asymmetric
+        // (stride 2 on even sizes) needs its own pad.
+        let (input, padding) = if top == bottom && left == right {
+            (x.shallow_clone(), [top, left])
         } else {
-            x.constant_pad_nd([left, right, top, bottom]).conv2d(
-                &self.w,
-                Some(&self.b),
-                [self.stride],
-                [0],
-                [1],
-                self.groups,
-            )
+            (x.constant_pad_nd([left, right, top, bottom]), [0, 0])
         };
+        let mut y = input.conv2d(
+            &self.w,
+            Some(&self.b),
+            [self.stride],
+            padding,
+            [1],
+            self.groups,
+        );
         if self.relu6 {
             let _ = y.relu6_();
         }
