@@ -17,7 +17,7 @@
 #          benches/extract_pytorch.py on the first 300 images of
 #          runs/co3d-retrieve/test.jsonl (end to end; `epirank bench extract`
 #          times the two epirank paths alone).
-# step:    one frozen-RRT training step (benches/rrt_step.sh).
+# step:    one frozen-RRT training step, fp32 and bf16 (benches/rrt_step.sh).
 #
 # Needs `bash scripts/setup.sh` and `cargo build --release -p epirank`;
 # installs faiss-cpu into .venv when missing (knn).
@@ -143,13 +143,19 @@ fi
 if [[ $what == all || $what == step ]]; then
   : > "$tmp/step.jsonl"
   for ((r = 0; r < reps; r++)); do
-    bash benches/rrt_step.sh 16 "$threads" | grep '^{' >> "$tmp/step.jsonl"
+    for prec in fp32 bf16; do
+      bash benches/rrt_step.sh 16 "$threads" "$prec" | grep '^{' >> "$tmp/step.jsonl"
+    done
   done
   python3 - "$tmp/step.jsonl" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
-e = statistics.median(r["ms"] for r in rows if r["impl"] == "epirank")
-p = statistics.median(r["ms"] for r in rows if r["impl"] == "pytorch")
-print(f"\nfrozen-RRT training step, batch 16 (32 pairs): epirank {e:.1f} ms, PyTorch {p:.1f} ms, ratio {e / p:.2f}x (goal <= 1.0)")
+med = lambda impl, prec: statistics.median(r["ms"] for r in rows if r["impl"] == impl and r["precision"] == prec)
+print()
+for prec in ("fp32", "bf16"):
+    e, p = med("epirank", prec), med("pytorch", prec)
+    ref = "PyTorch" if prec == "fp32" else "PyTorch bf16 autocast"
+    print(f"frozen-RRT training step, batch 16 (32 pairs), {prec}: epirank {e:.1f} ms, {ref} {p:.1f} ms, ratio {e / p:.2f}x (goal <= 1.0)")
+print(f"epirank bf16 / fp32: {med('epirank', 'bf16') / med('epirank', 'fp32'):.2f}x")
 PY
 fi

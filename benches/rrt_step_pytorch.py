@@ -7,7 +7,7 @@ BCE on the match logits, backward, gradient-norm clipping at 1, Adam at
 3e-4. Prints one JSON line with the median ms per step.
 
 Usage:
-    .venv/bin/python benches/rrt_step_pytorch.py [--batch 16 --threads 2 --warmup 3 --iters 20]
+    .venv/bin/python benches/rrt_step_pytorch.py [--batch 16 --threads 2 --warmup 3 --iters 20 --autocast]
 """
 import argparse
 import json
@@ -29,6 +29,7 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--autocast", action="store_true", help="the forward under CPU bf16 autocast")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -46,10 +47,12 @@ def main():
         ix = torch.randint(0, n, (3 * b,))
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=False)
-        tokens = remap(pool.index_select(0, ix))
-        src = tokens[:b].repeat(2, 1, 1, 1)
-        tgt = tokens[b:]
-        logits, _, _ = matcher(src, tgt)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=a.autocast):
+            tokens = remap(pool.index_select(0, ix))
+            src = tokens[:b].repeat(2, 1, 1, 1)
+            tgt = tokens[b:]
+            logits, _, _ = matcher(src, tgt)
+        logits = logits.float()
         loss = nn.functional.binary_cross_entropy_with_logits(logits, labels)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -57,6 +60,7 @@ def main():
         if i >= a.warmup:
             times.append((time.perf_counter() - t0) * 1e3)
     print(json.dumps({"bench": "rrt-step", "impl": "pytorch", "batch": b, "threads": a.threads,
+                      "precision": "bf16" if a.autocast else "fp32",
                       "ms": statistics.median(times)}))
 
 

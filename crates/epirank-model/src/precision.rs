@@ -34,6 +34,11 @@ impl Precision {
         }
     }
 
+    /// Whether this is [`Precision::Fp32`] (serde's `skip_serializing_if`).
+    pub fn is_fp32(&self) -> bool {
+        *self == Precision::Fp32
+    }
+
     /// `"fp32"` or `"bf16"`.
     pub fn name(self) -> &'static str {
         match self {

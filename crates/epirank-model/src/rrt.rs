@@ -114,6 +114,22 @@ fn linear(vs: nn::Path, i: i64, o: i64) -> nn::Linear {
     )
 }
 
+/// `x Wᵀ + b` with the GEMM in `kind`: the identity cast in fp32; in bf16
+/// the input, weight and bias are cast for the call (autograd carries the
+/// gradient back to the fp32 master weights through the casts) and the
+/// result stays bf16 — PyTorch CPU autocast's rule for `linear`.
+fn linear_in(x: &Tensor, w: &Tensor, b: Option<&Tensor>, kind: Kind) -> Tensor {
+    if kind == Kind::Float {
+        return x.linear(w, b);
+    }
+    x.to_kind(kind)
+        .linear(&w.to_kind(kind), b.map(|b| b.to_kind(kind)).as_ref())
+}
+
+fn nn_linear_in(x: &Tensor, l: &nn::Linear, kind: Kind) -> Tensor {
+    linear_in(x, &l.ws, l.bs.as_ref(), kind)
+}
+
 /// Softmax attention `softmax(q kᵀ / √d_h) v` through libtorch's fused
 /// kernel (no dropout, no mask, no `[B, H, L, L]` scores materialised).
 fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Tensor {
@@ -151,23 +167,32 @@ impl SelfAttention {
     /// x: [B, L, d] → (out [B, L, d], raw logits [B, H, L, L] when
     /// `scores`; otherwise libtorch's fused attention, which never
     /// materialises them).
-    fn forward(&self, x: &Tensor, scores: bool) -> (Tensor, Option<Tensor>) {
+    fn forward(&self, x: &Tensor, scores: bool, kind: Kind) -> (Tensor, Option<Tensor>) {
         let (b, l, d) = x.size3().expect("tokens are [B, L, d]");
         let dh = d / self.heads;
-        let qkv = x.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
+        let qkv = linear_in(x, &self.in_proj_weight, Some(&self.in_proj_bias), kind);
         let split = |t: Tensor| t.view([b, l, self.heads, dh]).permute([0, 2, 1, 3]);
         let mut parts = qkv.chunk(3, -1).into_iter();
         let q = split(parts.next().expect("q"));
         let k = split(parts.next().expect("k"));
         let v = split(parts.next().expect("v"));
-        let (out, raw) = if scores {
-            let raw = q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt();
-            (raw.softmax(-1, Kind::Float).matmul(&v), Some(raw))
+        // libtorch's fused attention where nobody reads the logits — in
+        // fp32 only: on the CPU its bf16 backward is 2.5× slower than the
+        // explicit product's (measured on the training step, 32 pairs).
+        let (out, raw) = if scores || kind != Kind::Float {
+            // The raw logits (what the Epipolar Loss reads) and their
+            // softmax in fp32 whatever the GEMMs' kind.
+            let raw = q.matmul(&k.transpose(-2, -1)).to_kind(Kind::Float) / (dh as f64).sqrt();
+            let p = raw.softmax(-1, Kind::Float).to_kind(kind);
+            (p.matmul(&v), scores.then_some(raw))
         } else {
             (fused_attention(&q, &k, &v), None)
         };
         let out = out.permute([0, 2, 1, 3]).contiguous().view([b, l, d]);
-        (self.out_proj.forward(&out), raw)
+        (
+            nn_linear_in(&out, &self.out_proj, kind).to_kind(Kind::Float),
+            raw,
+        )
     }
 }
 
@@ -198,10 +223,13 @@ impl EncoderLayer {
 
     /// x: [B, L, d] → (y [B, L, d], raw attention logits [B, H, L, L] when
     /// `scores`).
-    fn forward(&self, x: &Tensor, scores: bool) -> (Tensor, Option<Tensor>) {
-        let (a, scores) = self.self_attn.forward(x, scores);
+    /// `kind`: the GEMMs' kind; the residual stream and the layer norms
+    /// stay fp32.
+    fn forward(&self, x: &Tensor, scores: bool, kind: Kind) -> (Tensor, Option<Tensor>) {
+        let (a, scores) = self.self_attn.forward(x, scores, kind);
         let x = self.norm1.forward(&(x + a));
-        let f = self.linear2.forward(&self.linear1.forward(&x).relu());
+        let h = nn_linear_in(&x, &self.linear1, kind).relu();
+        let f = nn_linear_in(&h, &self.linear2, kind).to_kind(Kind::Float);
         (self.norm2.forward(&(x + f)), scores)
     }
 }
@@ -251,6 +279,8 @@ pub struct Rrt {
     layers: Vec<EncoderLayer>,
     classifier: nn::Linear,
     cfg: RrtConfig,
+    /// Kind of [`Rrt::forward`]'s GEMMs ([`Rrt::set_precision`]).
+    precision: crate::precision::Precision,
 }
 
 impl Rrt {
@@ -268,12 +298,29 @@ impl Rrt {
                 .collect(),
             classifier: linear(&vs / "classifier", cfg.d_model, 1),
             cfg,
+            precision: crate::precision::Precision::Fp32,
         }
     }
 
     /// The configuration.
     pub fn config(&self) -> RrtConfig {
         self.cfg
+    }
+
+    /// The precision of [`Rrt::forward`]'s matrix products (training; the
+    /// inference path has its own, [`Rrt::scorer`]). In bf16 every GEMM and
+    /// the attention take bf16 inputs (weights cast per call from their
+    /// fp32 masters, which the optimiser updates), while the residual
+    /// stream, the layer norms, the softmax of the returned raw logits, the
+    /// raw logits themselves and the classifier stay fp32 — PyTorch CPU
+    /// autocast's split. Default fp32.
+    pub fn set_precision(&mut self, precision: crate::precision::Precision) {
+        self.precision = precision;
+    }
+
+    /// The precision of [`Rrt::forward`].
+    pub fn precision(&self) -> crate::precision::Precision {
+        self.precision
     }
 
     /// Scores pairs.
@@ -311,7 +358,7 @@ impl Rrt {
         for (i, layer) in self.layers.iter().enumerate() {
             // Only the last layer's raw logits are ever returned.
             let want = attention.is_some() && i + 1 == self.layers.len();
-            let (y, scores) = layer.forward(&x, want);
+            let (y, scores) = layer.forward(&x, want, self.precision.kind());
             if want {
                 last_scores = scores;
             }
@@ -602,5 +649,60 @@ mod tests {
         assert!(err < 0.1, "err {err}");
         assert!(corr > 0.9, "correlation {corr}");
         assert!(err > 0.0);
+    }
+
+    /// Logits, raw attention logits and the gradients of a loss on both,
+    /// at `precision`, of one model on one batch: what a training step
+    /// reads. (The same model and inputs for both precisions: the tests run
+    /// in parallel and share libtorch's generator.)
+    fn step(
+        vs: &nn::VarStore,
+        r: &mut Rrt,
+        x: &(Tensor, Tensor),
+        precision: Precision,
+    ) -> (Tensor, Tensor, Vec<Tensor>) {
+        r.set_precision(precision);
+        let mut vars = vs.variables().into_iter().collect::<Vec<_>>();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (_, v) in &vars {
+            v.grad().defined().then(|| v.grad().zero_());
+        }
+        let out = r.forward(&x.0, &x.1, None, Some(HeadReduction::Mean));
+        let a12 = out.a12.expect("a12");
+        let loss = (&out.logits - 1.0).square().sum(Kind::Float) + a12.sigmoid().mean(Kind::Float);
+        loss.backward();
+        let grads = vars.iter().map(|(_, v)| v.grad().copy()).collect();
+        (out.logits.detach(), a12.detach(), grads)
+    }
+
+    #[test]
+    fn bf16_training_forward_and_gradients_follow_fp32() {
+        let (vs, mut r) = rrt();
+        let (s, t, _, _) = pairs(6);
+        let x = (s, t);
+        let (lf, af, gf) = step(&vs, &mut r, &x, Precision::Fp32);
+        let (lb, ab, gb) = step(&vs, &mut r, &x, Precision::Bf16);
+        // The master weights and every output the losses read stay fp32.
+        assert_eq!((lb.kind(), ab.kind()), (Kind::Float, Kind::Float));
+        let corr = |a: &Tensor, b: &Tensor| {
+            let x = Tensor::stack(&[a.flatten(0, -1), b.flatten(0, -1)], 0);
+            f64::try_from(x.corrcoef().get(0).get(1)).unwrap()
+        };
+        assert!(max_diff(&lf, &lb) < 0.1, "logits {lf} vs {lb}");
+        assert!(max_diff(&lf, &lb) > 0.0, "bf16 computed nothing in bf16");
+        assert!(corr(&af, &ab) > 0.99, "raw attention {}", corr(&af, &ab));
+        // Every parameter gets a gradient pointing the same way: a cast
+        // that cut the graph would leave zeros (correlation NaN or 0).
+        assert_eq!(gf.len(), gb.len());
+        for (i, (f, b)) in gf.iter().zip(&gb).enumerate() {
+            assert_eq!(b.kind(), Kind::Float);
+            if f.numel() < 2 {
+                let rel = max_diff(f, b) / f.abs().max().double_value(&[]).max(1e-12);
+                assert!(rel < 0.1, "parameter {i}: gradient {f} vs {b}");
+                continue;
+            }
+            let c = corr(f, b);
+            assert!(c > 0.95, "parameter {i}: gradient correlation {c}");
+        }
     }
 }

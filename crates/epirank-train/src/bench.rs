@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use epirank_model::model::{ModelConfig, RetrievalModel};
+use epirank_model::precision::Precision;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -42,9 +43,16 @@ pub struct StepTimes {
 
 /// Times `iters` steps (after `warmup`) of the frozen RRT stage with the
 /// `cpu` preset's optimiser and `batch` anchors per step.
-pub fn rrt_step(batch: usize, warmup: usize, iters: usize, device: Device) -> Result<StepTimes> {
+pub fn rrt_step(
+    batch: usize,
+    warmup: usize,
+    iters: usize,
+    precision: Precision,
+    device: Device,
+) -> Result<StepTimes> {
     tch::manual_seed(0);
-    let model = RetrievalModel::new(ModelConfig::default(), device);
+    let mut model = RetrievalModel::new(ModelConfig::default(), device);
+    model.matcher.set_precision(precision);
     // 2 views per instance, enough instances for distinct triplets.
     let n = (4 * batch).max(8);
     let cache = FeatureCache {
@@ -56,6 +64,7 @@ pub fn rrt_step(batch: usize, warmup: usize, iters: usize, device: Device) -> Re
     let global = Tensor::randn([n as i64, 128], (Kind::Float, device));
     let mut cfg = PresetName::Cpu.preset().rrt;
     cfg.batch = batch;
+    cfg.precision = precision;
     let mut task = RerankTask::new(cfg.clone(), &cache, &global, None)?;
     let mut opt = Optimizer::new(&model.vs, &trainable(Stage::Frozen), cfg.optim.clone())?;
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -169,8 +178,10 @@ mod tests {
     #[test]
     fn the_step_bench_runs_real_steps() {
         let _g = crate::TORCH_RNG.lock();
-        let t = rrt_step(2, 1, 2, Device::Cpu).unwrap();
-        assert_eq!(t.all_ms.len(), 2);
-        assert!(t.ms > 0.0 && t.ms.is_finite());
+        for p in [Precision::Fp32, Precision::Bf16] {
+            let t = rrt_step(2, 1, 2, p, Device::Cpu).unwrap();
+            assert_eq!(t.all_ms.len(), 2);
+            assert!(t.ms > 0.0 && t.ms.is_finite());
+        }
     }
 }

@@ -20,6 +20,7 @@ use epirank_geometry::{
 };
 use epirank_model::loss::{epipolar_loss, match_loss, max_epipolar_loss, smoothed_match_loss};
 use epirank_model::model::RetrievalModel;
+use epirank_model::precision::Precision;
 use epirank_model::rrt::HeadReduction;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -99,6 +100,12 @@ pub struct RerankConfig {
     /// pairs it does not hold as reliable get no epipolar term (issue #11).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pseudo_geometry: Option<std::path::PathBuf>,
+    /// Precision of the RRT's matrix products in training
+    /// ([`epirank_model::rrt::Rrt::set_precision`]; fp32 master weights,
+    /// optimiser and validation either way). Absent from the run config
+    /// when fp32, so runs made before it resume unchanged.
+    #[serde(default, skip_serializing_if = "Precision::is_fp32")]
+    pub precision: Precision,
 }
 
 /// Name of the fused selection among a run's alternative models.
@@ -933,6 +940,7 @@ mod tests {
             label_smoothing: 0.0,
             aug_views: 0,
             pseudo_geometry: None,
+            precision: Precision::Fp32,
         }
     }
 

@@ -185,7 +185,11 @@ fn train_resume_and_table1() {
     let t1 = dir.path().join("t1");
     let mut v = vec!["experiment".to_string(), "table1".into()];
     v.extend(common(&t1));
-    v.extend(["--seeds", "1"].iter().map(|x| x.to_string()));
+    v.extend(
+        ["--seeds", "1", "--rrt-epochs", "5"]
+            .iter()
+            .map(|x| x.to_string()),
+    );
     let out = call(v.clone());
     assert!(out.contains("table1.md"), "{out}");
     let summary = json(&t1.join("summary.json"));

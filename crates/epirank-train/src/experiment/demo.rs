@@ -18,6 +18,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use epirank_data::co3d_retrieve::{build_co3d_retrieve, Co3dRetrieveOptions};
 use epirank_data::synth::{self, SynthParams};
+use epirank_model::precision::Precision;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use tch::Device;
@@ -27,6 +28,9 @@ use crate::output::{emit, write_atomic, write_json, Bar};
 use crate::shipped::{check_test_split, shipped_rows};
 
 /// What the demo runs.
+/// The demo's RRT epochs unless told otherwise (the `cpu` preset trains 20).
+pub const DEMO_RRT_EPOCHS: usize = 5;
+
 #[derive(Debug, Clone)]
 pub struct DemoConfig {
     /// Run directory.
@@ -35,7 +39,7 @@ pub struct DemoConfig {
     pub instances_per_category: usize,
     /// Seed of data, initialisation and sampling.
     pub seed: u64,
-    /// Epochs of each RRT (default: the cpu preset's; the same for every RRT row).
+    /// Epochs of each RRT (default [`DEMO_RRT_EPOCHS`]; the same for every RRT row).
     pub rrt_epochs: Option<usize>,
     /// The shipped reranker to evaluate beside the live rows, and whether
     /// it must be (`false`: skipped with a note when missing or trained
@@ -117,10 +121,12 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
     };
 
     stage("4/4 Table 1 rows on the cached features (cpu preset), then the shipped reranker");
-    if let Some(e) = cfg.rrt_epochs {
-        preset.rrt.optim = preset.rrt.optim.stretched(preset.rrt.epochs, e);
-        preset.rrt.epochs = e;
-    }
+    // The demo's budget: 5 RRT epochs (the preset's 20 would take it past
+    // ten minutes), in fp32 like the run its README table comes from.
+    preset.override_rrt(
+        Some(cfg.rrt_epochs.unwrap_or(DEMO_RRT_EPOCHS)),
+        Some(Precision::Fp32),
+    );
     // One λ, the preset's (Table 1 chooses it on validation among three).
     preset.lambdas = vec![preset.rrt.lambda];
     let group = out.join("rows").join(format!("seed-{}", cfg.seed));

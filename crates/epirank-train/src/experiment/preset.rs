@@ -8,6 +8,7 @@ use crate::optim::{OptimSpec, Rule};
 use crate::rerank::{EpiLoss, RerankConfig, Selection, Stage};
 use crate::split::ValSplit;
 use epirank_geometry::GuideRule;
+use epirank_model::precision::Precision;
 
 /// Everything a Table 1 run trains with.
 #[derive(Debug, Clone, Serialize)]
@@ -40,7 +41,8 @@ pub enum PresetName {
     /// The RRT recipe for SOP: SGD Nesterov 0.9, lr 1e-3, wd 4e-4; L_EPI 40
     /// epochs at a constant 1e-4.
     PaperSop,
-    /// Small and fast for 2 CPU cores (the demo and the README's Table 1).
+    /// Sized for 2 CPU cores: Adam 3e-4 with warm-up and clipping, 20 RRT
+    /// epochs of 16 anchors (the README's Table 1; the demo runs 5).
     Cpu,
 }
 
@@ -75,6 +77,22 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
         label_smoothing: 0.0,
         aug_views: 0,
         pseudo_geometry: None,
+        precision: Precision::Fp32,
+    }
+}
+
+impl Preset {
+    /// Replaces the frozen RRT's epochs (its schedule stretched to them)
+    /// and the RRT's training precision (both stages) where given.
+    pub fn override_rrt(&mut self, epochs: Option<usize>, precision: Option<Precision>) {
+        if let Some(e) = epochs {
+            self.rrt.optim = self.rrt.optim.stretched(self.rrt.epochs, e);
+            self.rrt.epochs = e;
+        }
+        if let Some(p) = precision {
+            self.rrt.precision = p;
+            self.finetune.precision = p;
+        }
     }
 }
 
@@ -153,9 +171,12 @@ impl PresetName {
                     smooth_decay: true,
                     clip_norm: Some(1.0),
                 };
+                // 20 epochs: the data-scaling runs (README, issue #10) found
+                // the RRT still improving on validation at 5 and selecting
+                // epochs 5–17 of 20; the demo keeps 5 (`DEMO_RRT_EPOCHS`).
                 let rrt = RerankConfig {
                     lambda: 2e-4,
-                    ..rrt_base(5, 16, adam(3e-4, 40, 5))
+                    ..rrt_base(20, 16, adam(3e-4, 40, 20))
                 };
                 Preset {
                     name: "cpu".into(),

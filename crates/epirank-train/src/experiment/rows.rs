@@ -272,6 +272,7 @@ pub fn rrt_model(
     tch::manual_seed(seed as i64);
     let mut m = RetrievalModel::load(init, sd.device())
         .with_context(|| format!("loading the initial model {}", init.display()))?;
+    m.matcher.set_precision(cfg.precision);
     let finetune = cfg.stage == Stage::Finetune;
     let images = finetune.then(|| ImageSource {
         manifest: &sd.train_manifest,

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use epirank_model::precision::Precision;
 use serde_json::{json, Value};
 use tch::Device;
 
@@ -45,6 +46,10 @@ pub struct Table1Config {
     /// Frozen-feature caches (shared between runs; names carry the manifest hash).
     pub cache_dir: PathBuf,
     pub device: Device,
+    /// Override of the preset's frozen-RRT epochs (its schedule stretched).
+    pub rrt_epochs: Option<usize>,
+    /// Precision of the RRT's training GEMMs (default: the preset's, fp32).
+    pub precision: Option<Precision>,
 }
 
 /// Runs `methods` × `settings` × seeds into `out`; writes `summary.json`
@@ -62,7 +67,8 @@ pub fn table1(a: &Table1Config) -> Result<String> {
             .filter(|m| a.methods.contains(m))
             .collect()
     };
-    let preset = a.preset.preset();
+    let mut preset = a.preset.preset();
+    preset.override_rrt(a.rrt_epochs, a.precision);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     write_json(&a.out.join("preset.json"), &preset)?;
     let mut rows = Vec::new();

@@ -143,6 +143,9 @@ enum BenchCommand {
         /// Timed steps (the median is reported).
         #[arg(long, default_value_t = 20)]
         iters: usize,
+        /// Precision of the RRT's matrix products (fp32 master weights either way).
+        #[arg(long, default_value = "fp32")]
+        precision: Precision,
         /// One JSON line instead of text.
         #[arg(long)]
         json: bool,
@@ -336,22 +339,24 @@ pub fn run(args: BenchArgs) -> Result<()> {
             batch,
             warmup,
             iters,
+            precision,
             json,
             device,
         } => {
             if batch == 0 || iters == 0 {
                 anyhow::bail!("--batch and --iters must be at least 1");
             }
-            let t = epirank_train::bench::rrt_step(batch, warmup, iters, device.resolve()?)?;
+            let t =
+                epirank_train::bench::rrt_step(batch, warmup, iters, precision, device.resolve()?)?;
             if json {
                 let v = serde_json::json!({
                     "bench": "rrt-step", "impl": "epirank", "batch": t.batch,
-                    "threads": tch::get_num_threads(), "ms": t.ms,
+                    "precision": precision, "threads": tch::get_num_threads(), "ms": t.ms,
                 });
                 emit(&format!("{v}\n"));
             } else {
                 emit(&format!(
-                    "rrt-step: batch {} ({} pairs), {} threads: {:.1} ms per step (median of {iters})\n",
+                    "rrt-step: batch {} ({} pairs), {precision}, {} threads: {:.1} ms per step (median of {iters})\n",
                     t.batch,
                     2 * t.batch,
                     tch::get_num_threads(),

@@ -29,7 +29,7 @@ pub struct DemoArgs {
     /// Seed of data, initialisation and sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Epochs of each RRT (default: the cpu preset's; the same for every RRT row).
+    /// Epochs of each RRT (default 5, the demo's budget; the cpu preset trains 20).
     #[arg(long)]
     rrt_epochs: Option<usize>,
     /// The shipped reranker to evaluate beside the live rows (default: the repository's models/).

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+use epirank_model::precision::Precision;
 use epirank_train::experiment::{
     rerank_config, train_global, train_rerank, PresetName, StageOutcome, StageRun,
 };
@@ -129,6 +130,11 @@ struct RerankArgs {
     /// get no epipolar term.
     #[arg(long)]
     pseudo_geometry: Option<PathBuf>,
+    /// Precision of the RRT's matrix products in training (fp32 master weights, optimiser and
+    /// validation either way). Default: bf16 where the device computes it natively (CUDA, a CPU
+    /// with AVX-512 BF16 or AMX), fp32 elsewhere.
+    #[arg(long)]
+    precision: Option<Precision>,
 }
 
 /// Replaces `field` with the override when one was given.
@@ -151,6 +157,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
         TrainCommand::Rerank(a) => {
             let c = &a.c;
+            let device = c.device.resolve()?;
             let mut cfg = rerank_config(c.preset, a.stage, a.epi, a.epe)?;
             if let Some(e) = c.epochs {
                 cfg.optim = cfg.optim.stretched(cfg.epochs, e);
@@ -158,6 +165,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             set(&mut cfg.epochs, c.epochs);
             set(&mut cfg.label_smoothing, a.label_smoothing);
             set(&mut cfg.aug_views, a.aug_views);
+            cfg.precision = a.precision.unwrap_or_else(|| Precision::fast_for(device));
             if let Some(p) = &a.pseudo_geometry {
                 if !p.is_file() {
                     anyhow::bail!(
