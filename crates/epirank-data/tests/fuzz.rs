@@ -16,7 +16,7 @@ use std::io::Write;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 
-use epirank_data::co3d::{read_jgz_limited, FrameAnnotation};
+use epirank_data::co3d::{read_jgz_limited, FrameAnnotation, SequenceAnnotation};
 use epirank_data::manifest::Manifest;
 use epirank_data::ply::read_ply_points;
 use epirank_data::sop::parse_sop_list;
@@ -35,6 +35,15 @@ fn ply_binary() -> Vec<u8> {
 }
 
 fn frame_annotations() -> Vec<u8> {
+    synth_file("frame_annotations.jgz")
+}
+
+fn sequence_annotations() -> Vec<u8> {
+    synth_file("sequence_annotations.jgz")
+}
+
+/// `name` of the synthetic generator's one category.
+fn synth_file(name: &str) -> Vec<u8> {
     // A valid file is whatever the synthetic generator writes.
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("co3d");
@@ -50,10 +59,10 @@ fn frame_annotations() -> Vec<u8> {
     let cat = std::fs::read_dir(&root)
         .unwrap()
         .filter_map(|e| e.ok())
-        .find(|e| e.path().join("frame_annotations.jgz").is_file())
+        .find(|e| e.path().join(name).is_file())
         .unwrap()
         .path();
-    std::fs::read(cat.join("frame_annotations.jgz")).unwrap()
+    std::fs::read(cat.join(name)).unwrap()
 }
 
 /// One edit of a valid file.
@@ -158,6 +167,10 @@ fn jgz(p: &Path) -> epirank_data::error::Result<usize> {
     read_jgz_limited::<Vec<FrameAnnotation>>(p, 1 << 24).map(|v| v.len())
 }
 
+fn sequence_jgz(p: &Path) -> epirank_data::error::Result<usize> {
+    read_jgz_limited::<Vec<SequenceAnnotation>>(p, 1 << 24).map(|v| v.len())
+}
+
 fn image(p: &Path) -> Result<u32, epirank_data::pipeline::PipelineError> {
     epirank_data::pipeline::decode_rgb(p).map(|(img, _)| img.width())
 }
@@ -216,6 +229,7 @@ fuzz_targets! {
     ply_ascii: "pointcloud.ply", || PLY_ASCII.as_bytes().to_vec(), read_ply_points;
     ply_binary_le: "pointcloud.ply", ply_binary, read_ply_points;
     frame_annotations_jgz: "frame_annotations.jgz", frame_annotations, jgz;
+    sequence_annotations_jgz: "sequence_annotations.jgz", sequence_annotations, sequence_jgz;
     png_image: "frame000001.png", || png(9, 7), image;
     jpeg_image: "frame000001.jpg", || jpeg(9, 7), image;
 }

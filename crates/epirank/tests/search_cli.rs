@@ -212,6 +212,55 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
     a16[at + 2] = "fp16";
     let err = fails(&a16);
     assert!(err.contains("use fp32 or bf16"), "{err}");
+    // `experiment zero-shot` runs these same steps: its global and RRT
+    // rows are the numbers above (here the "other" test split is the
+    // model's own, so they are also train rerank's); a reranker without a
+    // validated fusion weight is refused before anything is indexed.
+    let zs = d.join("zs");
+    let zargs = [
+        "experiment",
+        "zero-shot",
+        "--model",
+        s(&model),
+        "--test",
+        s(&test),
+        "--out",
+        s(&zs),
+        "--rerank-k",
+        "5",
+        "--k",
+        &all,
+    ];
+    let err = fails(&zargs);
+    assert!(
+        err.contains("--fusion-w") && !zs.join("index").exists(),
+        "{err}"
+    );
+    let mut zw = zargs.to_vec();
+    zw.extend(["--fusion-w", "0.5"]);
+    let out = ok(&zw);
+    assert!(out.contains("zero-shot.md"), "{out}");
+    let z = json(&zs.join("zero-shot.json"));
+    let rows = z["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    assert_eq!(rows[0]["R@1"], metrics["global"]["R@1"]);
+    assert_eq!(rows[0]["mAP"], metrics["global"]["mAP"]);
+    assert_eq!(rows[1]["R@1"], metrics["R@1"]);
+    assert_eq!(rows[1]["mAP"], metrics["mAP"]);
+    assert!(rows[2]["R@1"].is_number() && z["fusion_w"] == 0.5, "{z}");
+    // Again: every ranking's metrics are kept, nothing recomputed.
+    let t = std::fs::metadata(zs.join("fused.jsonl"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    ok(&zw);
+    assert_eq!(
+        std::fs::metadata(zs.join("fused.jsonl"))
+            .unwrap()
+            .modified()
+            .unwrap(),
+        t
+    );
     // An existing results file is kept unless --force.
     assert!(fails(&args).contains("--force"));
     check_report(d, &ix, &test, &model);

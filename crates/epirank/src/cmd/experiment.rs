@@ -1,11 +1,13 @@
 //! `epirank experiment table1`: every Table 1 row × setting × seed, through
 //! `epirank_train::experiment::table1` (resumable row by row; writes
-//! `summary.json` and `table1.md`).
+//! `summary.json` and `table1.md`); `experiment scaling` (the data-scaling
+//! curves) and `experiment zero-shot` (Table 3's protocol, [`super::zero_shot`]).
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+use epirank_model::precision::Precision;
 use epirank_train::curves::{scaling_png, scaling_point};
 use epirank_train::experiment::{table1, Method, PresetName, Setting, Table1Config};
 use epirank_train::output::{emit, write_atomic, write_json};
@@ -25,6 +27,9 @@ enum ExperimentCommand {
     /// Draw the data-scaling curves of finished `train rerank` runs (R@1 of
     /// global, RRT and fused against training instances, validation and test).
     Scaling(ScalingArgs),
+    /// The paper's Table 3 protocol: a reranker trained on one dataset, tested on another's
+    /// test split (global, RRT and fused rankings through index → search → eval).
+    ZeroShot(super::zero_shot::ZeroShotArgs),
 }
 
 #[derive(Args)]
@@ -63,6 +68,14 @@ pub struct Table1Args {
     /// Frozen-feature caches (shared between runs; names carry the manifest hash).
     #[arg(long, default_value = "runs/cache")]
     pub cache_dir: PathBuf,
+    /// Override the preset's frozen-RRT epochs (its schedule stretched to them).
+    #[arg(long)]
+    pub rrt_epochs: Option<usize>,
+    /// Precision of the RRT's training GEMMs (fp32 master weights, optimiser and evaluation
+    /// either way). Default: bf16 where the device computes it natively (CUDA, a CPU with
+    /// AVX-512 BF16 or AMX), fp32 elsewhere.
+    #[arg(long)]
+    pub precision: Option<Precision>,
     #[command(flatten)]
     pub device: DeviceOpts,
 }
@@ -99,7 +112,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             emit(&format!("{t}wrote {}\n", a.out.display()));
             Ok(())
         }
+        ExperimentCommand::ZeroShot(a) => super::zero_shot::run(a),
         ExperimentCommand::Table1(a) => {
+            let device = a.device.resolve()?;
             let t = table1(&Table1Config {
                 data: a.data,
                 out: a.out.clone(),
@@ -108,7 +123,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 settings: a.settings,
                 methods: a.methods,
                 cache_dir: a.cache_dir,
-                device: a.device.resolve()?,
+                device,
+                rrt_epochs: a.rrt_epochs,
+                precision: Some(a.precision.unwrap_or_else(|| Precision::fast_for(device))),
             })?;
             emit(&format!(
                 "\n{t}\nresults: {}/table1.md, {}/summary.json\n",

@@ -13,3 +13,4 @@ pub mod report;
 pub mod search;
 pub mod synth;
 pub mod train;
+pub mod zero_shot;
