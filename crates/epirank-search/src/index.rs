@@ -227,8 +227,35 @@ pub fn read_info(dir: &Path) -> Result<IndexInfo> {
             info.format
         );
     }
+    // What the file claims sizes nothing before it is checked here.
+    if !(1..=MAX_GRID).contains(&info.grid) || !(1..=MAX_DIM).contains(&info.dim) {
+        bail!(
+            "{}: grid {} and dim {} must be within 1..={MAX_GRID} and 1..={MAX_DIM}; the index is damaged: rebuild it",
+            p.display(),
+            info.grid,
+            info.dim
+        );
+    }
+    for s in &info.segments {
+        let plain = !s.name.is_empty()
+            && s.name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !plain {
+            bail!(
+                "{}: segment name {:?} is not a file stem inside the index folder; the index is damaged: rebuild it",
+                p.display(),
+                s.name
+            );
+        }
+    }
     Ok(info)
 }
+
+/// Largest token grid side an index may claim (448 px gives 14).
+pub const MAX_GRID: u32 = 64;
+/// Largest global descriptor dimension an index may claim.
+pub const MAX_DIM: usize = 1 << 16;
 
 fn write_info(dir: &Path, info: &IndexInfo) -> Result<()> {
     let text = serde_json::to_string_pretty(info)? + "\n";
