@@ -318,11 +318,6 @@ impl Rrt {
         self.precision = precision;
     }
 
-    /// The precision of [`Rrt::forward`].
-    pub fn precision(&self) -> crate::precision::Precision {
-        self.precision
-    }
-
     /// Scores pairs.
     ///
     /// `src_local`, `tgt_local`: `[B, d, s, s]` (query and reference local

@@ -108,6 +108,15 @@ pub struct RerankConfig {
     pub precision: Precision,
 }
 
+impl RerankConfig {
+    /// Trains `epochs` epochs, a decay over the whole run stretched with
+    /// them ([`OptimSpec::stretched`]).
+    pub fn set_epochs(&mut self, epochs: usize) {
+        self.optim = self.optim.stretched(self.epochs, epochs);
+        self.epochs = epochs;
+    }
+}
+
 /// Name of the fused selection among a run's alternative models.
 pub const FUSED: &str = "fused";
 /// Name of the pure (logit) selection among a run's alternative models.

@@ -14,8 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{ok, s, tiny_retrieve};
-use serde_json::Value;
+use common::{json, ok, run_log, s, tiny_retrieve, untimed};
 
 /// The tests run libtorch on both cores; one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -105,28 +104,11 @@ fn partial(p: &Path) -> PathBuf {
     PathBuf::from(format!("{}.partial", p.display()))
 }
 
-fn json(p: &Path) -> Value {
-    serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
-}
-
 /// Lines of a run's `log.jsonl` (0 before the first epoch ends).
 fn log_lines(run: &Path) -> usize {
     std::fs::read_to_string(run.join("log.jsonl"))
         .map(|t| t.lines().count())
         .unwrap_or(0)
-}
-
-/// The log without its timings.
-fn untimed_log(run: &Path) -> Vec<Value> {
-    std::fs::read_to_string(run.join("log.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| {
-            let mut v: Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().remove("wall_s");
-            v
-        })
-        .collect()
 }
 
 #[test]
@@ -232,7 +214,7 @@ fn train_killed_hard_resumes_exactly() {
         &g2.join("metrics.json"),
         || log_lines(&g2) >= 3,
     );
-    assert_eq!(untimed_log(&g1), untimed_log(&g2));
+    assert_eq!(untimed(run_log(&g1)), untimed(run_log(&g2)));
     assert!(
         std::fs::read(g1.join("model.safetensors")).unwrap()
             == std::fs::read(g2.join("model.safetensors")).unwrap(),
@@ -253,7 +235,7 @@ fn train_killed_hard_resumes_exactly() {
         &r2.join("metrics.json"),
         || log_lines(&r2) >= 2,
     );
-    assert_eq!(untimed_log(&r1), untimed_log(&r2));
+    assert_eq!(untimed(run_log(&r1)), untimed(run_log(&r2)));
     for f in ["model.safetensors", "model-fused.safetensors"] {
         let (x, y) = (r1.join(f), r2.join(f));
         assert_eq!(x.exists(), y.exists(), "{f}");
@@ -300,17 +282,13 @@ fn experiment_killed_hard_resumes_to_the_same_rows() {
         || log_lines(&rrt) >= 1,
     );
     assert!(t2.join("summary.json").exists());
-    let rows = |t: &Path| -> Vec<Value> {
-        json(&t.join("summary.json"))["rows"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|r| {
-                let mut r = r.clone();
-                r.as_object_mut().unwrap().remove("wall_s");
-                r
-            })
-            .collect()
+    let rows = |t: &Path| {
+        untimed(
+            json(&t.join("summary.json"))["rows"]
+                .as_array()
+                .unwrap()
+                .clone(),
+        )
     };
     let (a1, a2) = (rows(&t1), rows(&t2));
     assert_eq!(a1.len(), 4);

@@ -8,15 +8,11 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{fails, ok, s, tiny_retrieve};
+use common::{fails, json, ok, s, tiny_retrieve};
 use serde_json::Value;
 
 /// Both tests run libtorch on both cores; one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-}
 
 fn lines(p: &Path) -> Vec<Value> {
     std::fs::read_to_string(p)

@@ -6,16 +6,12 @@ mod common;
 
 use std::path::Path;
 
-use common::{fails, ok, s, tiny_retrieve};
+use common::{fails, json, ok, run_log, s, tiny_retrieve, untimed};
 use serde_json::Value;
 
 /// The tests of this file each run training processes on both cores; one
 /// at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-}
 
 /// The `method` of every row of a `summary.json`, in order.
 fn row_methods(summary: &Value) -> Vec<&str> {
@@ -24,24 +20,6 @@ fn row_methods(summary: &Value) -> Vec<&str> {
         .unwrap()
         .iter()
         .map(|r| r["method"].as_str().unwrap())
-        .collect()
-}
-
-fn log_lines(run: &Path) -> Vec<Value> {
-    std::fs::read_to_string(run.join("log.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
-/// Logs without their timings.
-fn untimed(v: Vec<Value>) -> Vec<Value> {
-    v.into_iter()
-        .map(|mut r| {
-            r.as_object_mut().unwrap().remove("wall_s");
-            r
-        })
         .collect()
 }
 
@@ -79,10 +57,10 @@ fn train_resume_and_table1() {
     let out = call(args(&base2, &["--epochs", "4", "--stop-after-epochs", "1"]));
     assert!(out.contains("re-run"), "{out}");
     assert!(!g2.join("metrics.json").exists());
-    assert_eq!(log_lines(&g2).len(), 1);
+    assert_eq!(run_log(&g2).len(), 1);
     let out = call(args(&base2, &["--epochs", "4"]));
     assert!(out.contains("resuming"), "{out}");
-    assert_eq!(untimed(log_lines(&g1)), untimed(log_lines(&g2)));
+    assert_eq!(untimed(run_log(&g1)), untimed(run_log(&g2)));
     let (m1, m2) = (
         json(&g1.join("metrics.json")),
         json(&g2.join("metrics.json")),
@@ -134,7 +112,7 @@ fn train_resume_and_table1() {
     call(rr(&r1));
     call(args(&rr(&r2), &["--stop-after-epochs", "2"]));
     call(rr(&r2));
-    let (l1, l2) = (untimed(log_lines(&r1)), untimed(log_lines(&r2)));
+    let (l1, l2) = (untimed(run_log(&r1)), untimed(run_log(&r2)));
     assert_eq!(l1.len(), 3);
     assert_eq!(l1, l2);
     assert!(l1[2]["epipolar"].as_f64().unwrap() > 0.0);

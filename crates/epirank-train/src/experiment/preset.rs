@@ -86,8 +86,7 @@ impl Preset {
     /// and the RRT's training precision (both stages) where given.
     pub fn override_rrt(&mut self, epochs: Option<usize>, precision: Option<Precision>) {
         if let Some(e) = epochs {
-            self.rrt.optim = self.rrt.optim.stretched(self.rrt.epochs, e);
-            self.rrt.epochs = e;
+            self.rrt.set_epochs(e);
         }
         if let Some(p) = precision {
             self.rrt.precision = p;

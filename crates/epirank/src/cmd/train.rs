@@ -160,9 +160,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
             let device = c.device.resolve()?;
             let mut cfg = rerank_config(c.preset, a.stage, a.epi, a.epe)?;
             if let Some(e) = c.epochs {
-                cfg.optim = cfg.optim.stretched(cfg.epochs, e);
+                cfg.set_epochs(e);
             }
-            set(&mut cfg.epochs, c.epochs);
             set(&mut cfg.label_smoothing, a.label_smoothing);
             set(&mut cfg.aug_views, a.aug_views);
             cfg.precision = a.precision.unwrap_or_else(|| Precision::fast_for(device));

@@ -77,3 +77,27 @@ pub fn tiny_retrieve(
     ]);
     (ret, text)
 }
+
+/// A JSON file, parsed.
+pub fn json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+/// Every line of a run folder's `log.jsonl`, parsed.
+pub fn run_log(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// Log lines or table rows without their timings (`wall_s`).
+pub fn untimed(v: Vec<serde_json::Value>) -> Vec<serde_json::Value> {
+    v.into_iter()
+        .map(|mut r| {
+            r.as_object_mut().unwrap().remove("wall_s");
+            r
+        })
+        .collect()
+}
