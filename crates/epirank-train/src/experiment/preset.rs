@@ -46,6 +46,14 @@ pub enum PresetName {
     Cpu,
 }
 
+/// The cpu preset's global-head epochs; its learning rate decays ×0.1
+/// smoothly over them. Chosen on validation (500 training instances, 3
+/// seeds, best-validation score): 60 epochs at a constant 1e-3 (the old
+/// preset) selected its last epoch on two seeds, still rising, and scored
+/// 70.6; decayed over 150, 300 and 600 epochs 72.3, 74.2 and 74.2. 300
+/// costs about 15 s on 2 cores.
+const GLOBAL_EPOCHS: usize = 300;
+
 fn sgd(lr: f64, wd: f64, decay_every: usize) -> OptimSpec {
     OptimSpec {
         rule: Rule::SGD_NESTEROV,
@@ -180,11 +188,11 @@ impl PresetName {
                 Preset {
                     name: "cpu".into(),
                     global: GlobalConfig {
-                        epochs: 60,
+                        epochs: GLOBAL_EPOCHS,
                         instances_per_batch: 32,
                         optim: OptimSpec {
                             clip_norm: None,
-                            ..adam(1e-3, 0, 0)
+                            ..adam(1e-3, 0, GLOBAL_EPOCHS)
                         },
                     },
                     finetune: RerankConfig {
