@@ -55,6 +55,10 @@
 //! The whole Table 1 is [`experiment::table1`]; the demo is
 //! [`experiment::demo`].
 
+#[cfg(test)]
+#[path = "../../fuzz_support.rs"]
+mod fuzz_support;
+
 pub mod augment;
 pub mod bench;
 pub mod cache;

@@ -93,7 +93,7 @@ impl RunDir {
             if &old != config {
                 let diff = diff_keys(&old, config);
                 bail!(
-                    "{} was started with another configuration (differs in: {}); use another --out or delete the folder",
+                    "{} was started with another configuration (its config.json differs in: {}); use another --out or delete the folder",
                     dir.display(),
                     diff.join(", ")
                 );
@@ -131,15 +131,63 @@ impl RunDir {
         self.read_state().ok().flatten().is_some_and(|s| s.finished) && self.model_path().is_file()
     }
 
+    /// `state.json`, checked: it only ever names this run's own files
+    /// (a hostile one must not make a resume read, overwrite or delete
+    /// anything outside `ckpt/`), and its epochs are consistent.
     fn read_state(&self) -> Result<Option<State>> {
         let p = self.dir.join("state.json");
         if !p.is_file() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&p)?;
-        Ok(Some(serde_json::from_str(&text).with_context(|| {
-            format!("{}: malformed; delete the run folder", p.display())
-        })?))
+        let text =
+            std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        let st: State = serde_json::from_str(&text)
+            .with_context(|| format!("{}: malformed; delete the run folder", p.display()))?;
+        self.check_state(&st)
+            .with_context(|| format!("{}: inconsistent; delete the run folder", p.display()))?;
+        Ok(Some(st))
+    }
+
+    fn check_state(&self, st: &State) -> Result<()> {
+        let ck = match st.epochs_done {
+            0 => String::new(),
+            n => rel(&self.dir, &self.ckpt(n - 1)),
+        };
+        if st.checkpoint != ck {
+            bail!(
+                "checkpoint {:?} after {} epochs (expected {ck:?})",
+                st.checkpoint,
+                st.epochs_done
+            );
+        }
+        let named = |what: &str, b: &Best, expected: PathBuf| -> Result<()> {
+            if b.epoch >= st.epochs_done {
+                bail!("{what} epoch {} of {} done", b.epoch, st.epochs_done);
+            }
+            let expected = rel(&self.dir, &expected);
+            if b.weights != expected {
+                bail!("{what} weights {:?} (expected {expected:?})", b.weights);
+            }
+            Ok(())
+        };
+        if let Some(b) = &st.best {
+            named("best", b, self.best_path(b.epoch))?;
+        }
+        for (name, b) in &st.alt_best {
+            let plain = !name.is_empty()
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            if !plain {
+                bail!("selection name {name:?} is not a plain name");
+            }
+            named(
+                &format!("best {name}"),
+                b,
+                self.alt_best_path(name, b.epoch),
+            )?;
+        }
+        Ok(())
     }
 
     fn write_state(&self, s: &State) -> Result<()> {
@@ -187,7 +235,8 @@ impl RunDir {
         if !p.is_file() {
             return Ok(Vec::new());
         }
-        std::fs::read_to_string(&p)?
+        std::fs::read_to_string(&p)
+            .with_context(|| format!("reading {}", p.display()))?
             .lines()
             .enumerate()
             .map(|(i, l)| {
@@ -344,6 +393,13 @@ pub fn fit<T: Task>(
         }
         Resume::From(start) => start,
     };
+    if start > spec.epochs {
+        bail!(
+            "{}: {start} epochs done but the run has {}; delete the run folder",
+            run.dir.join("state.json").display(),
+            spec.epochs
+        );
+    }
     if start > 0 {
         emit(&format!(
             "{label}: resuming {} after epoch {start}/{}\n",
@@ -972,5 +1028,210 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("epoch 3"), "{err}");
+    }
+
+    /// Hostile run folders (issue #15): `config.json`, `state.json` and
+    /// `log.jsonl` of an interrupted run replaced by arbitrary bytes, by
+    /// edits of the valid file, or (`state.json`) by valid JSON naming
+    /// files outside the run or epochs that cannot be. Resuming must
+    /// return an error naming the file, or finish; never panic, and never
+    /// read, write or delete a file outside the run folder.
+    mod hostile {
+        use super::*;
+        use crate::fuzz_support;
+        use proptest::prelude::*;
+
+        const FILES: [&str; 3] = ["config.json", "state.json", "log.jsonl"];
+
+        /// A run of 3 epochs with validation interrupted after 2, in
+        /// `root/run`, beside a valid checkpoint `root/outside.safetensors`
+        /// that a hostile path could name.
+        fn interrupted(root: &Path) -> PathBuf {
+            let run = root.join("run");
+            let mut t = Toy {
+                val_scores: Some(vec![1.0, 2.0, 3.0]),
+                ..toy(None)
+            };
+            let rd = RunDir::open(&run, &json!({"what": "hostile"})).unwrap();
+            fit(&rd, &mut model(), &mut t, &spec(3, Some(2)), "h").unwrap();
+            std::fs::copy(
+                run.join("ckpt/epoch-0001.safetensors"),
+                root.join("outside.safetensors"),
+            )
+            .unwrap();
+            run
+        }
+
+        /// Paths and numbers a hostile `state.json` might hold.
+        fn hostile_value(i: usize) -> Value {
+            let v = [
+                json!("/etc/passwd"),
+                json!("../outside.safetensors"),
+                json!("ckpt/../../outside.safetensors"),
+                json!(""),
+                json!("ckpt/epoch-0000.safetensors"),
+                json!("ckpt/best-epoch-0001.safetensors"),
+                json!(0),
+                json!(1),
+                json!(2),
+                json!(99),
+                json!(u64::MAX),
+                json!(-1),
+                json!(1e300),
+                json!(null),
+                json!({"epoch": 0, "score": 1.0, "weights": "../outside.safetensors"}),
+            ];
+            v[i % v.len()].clone()
+        }
+
+        /// Sets `field` (a key of the state, of its best, or an alternative
+        /// selection's name) of a valid state to a hostile value.
+        fn edit_state(text: &str, field: usize, value: usize) -> String {
+            let mut st: Value = serde_json::from_str(text).unwrap();
+            let v = hostile_value(value);
+            match field % 7 {
+                0 => st["checkpoint"] = v,
+                1 => st["epochs_done"] = v,
+                2 => st["best"]["weights"] = v,
+                3 => st["best"]["epoch"] = v,
+                4 => st["alt_best"]["alt"]["weights"] = v,
+                5 => st["alt_best"]["alt"]["epoch"] = v,
+                _ => {
+                    let alt = st["alt_best"]["alt"].take();
+                    let name = v.as_str().unwrap_or("../../x").to_string();
+                    st["alt_best"] = Value::Object([(name, alt)].into_iter().collect());
+                }
+            }
+            st.to_string()
+        }
+
+        /// Byte edits of a valid file: flips, JSON punctuation, deletions,
+        /// truncation.
+        fn edit_bytes(mut b: Vec<u8>, edits: &[(usize, u8, u8)]) -> Vec<u8> {
+            for &(at, op, byte) in edits {
+                if b.is_empty() {
+                    break;
+                }
+                let i = at % b.len();
+                match op % 4 {
+                    0 => b[i] = byte,
+                    1 => b.insert(i, b"{}[]\",:0-e"[byte as usize % 10]),
+                    2 => {
+                        b.remove(i);
+                    }
+                    _ => b.truncate(i),
+                }
+            }
+            b
+        }
+
+        fn listing(root: &Path) -> Vec<(String, u64)> {
+            let mut v: Vec<_> = std::fs::read_dir(root)
+                .unwrap()
+                .map(|e| {
+                    let e = e.unwrap();
+                    (
+                        e.file_name().to_string_lossy().into_owned(),
+                        e.metadata().unwrap().len(),
+                    )
+                })
+                .collect();
+            v.sort();
+            v
+        }
+
+        /// One case: `file` of the interrupted run replaced by `bytes`.
+        fn case(file: usize, bytes: impl FnOnce(&[u8]) -> Vec<u8>) {
+            let _g = crate::TORCH_RNG.lock();
+            let root = tempfile::tempdir().unwrap();
+            let run = interrupted(root.path());
+            let name = FILES[file % FILES.len()];
+            let valid = std::fs::read(run.join(name)).unwrap();
+            std::fs::write(run.join(name), bytes(&valid)).unwrap();
+            let before = listing(root.path());
+            let outside = std::fs::read(root.path().join("outside.safetensors")).unwrap();
+            let mut t = Toy {
+                val_scores: Some(vec![1.0, 2.0, 3.0]),
+                ..toy(None)
+            };
+            let r = RunDir::open(&run, &json!({"what": "hostile"}))
+                .and_then(|rd| fit(&rd, &mut model(), &mut t, &spec(3, None), "h").map(|_| rd));
+            match r {
+                Ok(rd) => assert!(rd.finished(), "{name}: Ok but not finished"),
+                Err(e) => {
+                    let e = format!("{e:#}");
+                    assert!(
+                        FILES.iter().any(|f| e.contains(f)) || e.contains(".safetensors"),
+                        "{name}: the error names no file: {e}"
+                    );
+                }
+            }
+            assert_eq!(
+                listing(root.path()),
+                before,
+                "{name}: files outside the run changed"
+            );
+            assert_eq!(
+                std::fs::read(root.path().join("outside.safetensors")).unwrap(),
+                outside
+            );
+        }
+
+        fn cases(long: bool) -> ProptestConfig {
+            fuzz_support::config(long, 24)
+        }
+
+        proptest! {
+            #![proptest_config(cases(false))]
+            #[test]
+            fn run_folders_survive_hostile_files(file in 0usize..3, random in prop::collection::vec(any::<u8>(), 0..128), edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<u8>()), 1..5), field in 0usize..7, value in 0usize..15) {
+                case(file, |_| random.clone());
+                case(file, |v| edit_bytes(v.to_vec(), &edits));
+                case(1, |v| edit_state(std::str::from_utf8(v).unwrap(), field, value).into_bytes());
+            }
+        }
+
+        proptest! {
+            #![proptest_config(cases(true))]
+            #[test]
+            #[ignore = "the long fuzz run: cargo test --release -p epirank-train --lib hostile -- --ignored"]
+            fn run_folders_survive_hostile_files_long(file in 0usize..3, random in prop::collection::vec(any::<u8>(), 0..1024), edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<u8>()), 1..5), field in 0usize..7, value in 0usize..15) {
+                case(file, |_| random.clone());
+                case(file, |v| edit_bytes(v.to_vec(), &edits));
+                case(1, |v| edit_state(std::str::from_utf8(v).unwrap(), field, value).into_bytes());
+            }
+        }
+
+        /// The hostile paths the structure-aware cases draw, each refused
+        /// by name (a regression check that does not depend on the draw).
+        #[test]
+        fn state_naming_files_outside_the_run_is_refused() {
+            for (field, value) in [
+                (0, 0),
+                (0, 1),
+                (0, 2),
+                (2, 1),
+                (4, 2),
+                (6, 1),
+                (1, 10),
+                (3, 9),
+            ] {
+                let _g = crate::TORCH_RNG.lock();
+                let root = tempfile::tempdir().unwrap();
+                let run = interrupted(root.path());
+                let text = std::fs::read_to_string(run.join("state.json")).unwrap();
+                std::fs::write(run.join("state.json"), edit_state(&text, field, value)).unwrap();
+                let rd = RunDir::open(&run, &json!({"what": "hostile"})).unwrap();
+                let mut t = Toy {
+                    val_scores: Some(vec![1.0, 2.0, 3.0]),
+                    ..toy(None)
+                };
+                let e = format!(
+                    "{:#}",
+                    fit(&rd, &mut model(), &mut t, &spec(3, None), "h").unwrap_err()
+                );
+                assert!(e.contains("state.json"), "field {field} value {value}: {e}");
+            }
+        }
     }
 }
