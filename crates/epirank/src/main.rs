@@ -67,7 +67,63 @@ fn main() {
         Command::Bench(args) => cmd::bench::run(args),
     };
     if let Err(e) = result {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", chain_text(&e));
         std::process::exit(1);
+    }
+}
+
+/// An error and its causes, `outer: inner: …`, leaving out a cause whose
+/// text an outer message already quotes (typed errors that print their
+/// source, e.g. `path: {source}`, would otherwise say it twice).
+fn chain_text(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !text.contains(&c) {
+            text.push_str(": ");
+            text.push_str(&c);
+        }
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::chain_text;
+    use anyhow::Context;
+
+    /// Like the crates' typed errors: prints its source and names it.
+    #[derive(Debug)]
+    struct Quoting {
+        path: String,
+        source: std::io::Error,
+    }
+
+    impl std::fmt::Display for Quoting {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "{}: {}", self.path, self.source)
+        }
+    }
+
+    impl std::error::Error for Quoting {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.source)
+        }
+    }
+
+    #[test]
+    fn a_quoted_cause_is_said_once_and_others_are_kept() {
+        let io = || std::io::Error::new(std::io::ErrorKind::NotFound, "No such file");
+        let e = anyhow::Error::new(Quoting {
+            path: "a.jsonl".into(),
+            source: io(),
+        })
+        .context("loading the manifest");
+        assert_eq!(
+            chain_text(&e),
+            "loading the manifest: a.jsonl: No such file"
+        );
+        let e = anyhow::Error::new(io()).context("reading b.json");
+        assert_eq!(chain_text(&e), "reading b.json: No such file");
     }
 }

@@ -233,4 +233,17 @@ fn bad_ranking_files_name_the_line() {
         s(&tmp.path().join("y")),
     ]);
     assert!(err.contains("pass --split"), "{err}");
+    // A missing manifest: named, and the OS's reason said once.
+    let missing = tmp.path().join("missing.jsonl");
+    let err = fails(&[
+        "eval",
+        "--manifest",
+        s(&missing),
+        "--ranking",
+        s(&rk),
+        "--out",
+        s(&tmp.path().join("z")),
+    ]);
+    assert!(err.contains("missing.jsonl"), "{err}");
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
 }
