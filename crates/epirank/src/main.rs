@@ -90,7 +90,6 @@ fn chain_text(e: &anyhow::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::chain_text;
-    use anyhow::Context;
 
     /// Like the crates' typed errors: prints its source and names it.
     #[derive(Debug)]
