@@ -42,7 +42,7 @@
 //! # fn main() -> anyhow::Result<()> {
 //! let device = tch::Device::Cpu;
 //! let preset = PresetName::Cpu.preset();
-//! let sd = SettingData::load(Path::new("RET"), Path::new("runs/cache"), false, preset.val, device)?;
+//! let sd = SettingData::load(Path::new("RET"), Path::new("runs/cache"), false, preset.val, 224, device)?;
 //! let (model, _run) = global_model(&sd, &preset, &preset.global, 0, Path::new("runs/g"), None)?;
 //! let g = global_descriptors(&model, &sd.test);
 //! let g = Vec::<f32>::try_from(g.flatten(0, -1))?;

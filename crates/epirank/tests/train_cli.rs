@@ -408,3 +408,90 @@ fn demo_runs_and_reruns_from_what_is_done() {
     let err = fails(&bad);
     assert!(err.contains("not this test split"), "{err}");
 }
+
+/// The appendix's high-resolution variant: `train global --image-size 448`
+/// caches 14×14 token maps, and `train rerank` on that head follows it —
+/// 14×14 tokens, 196×196 epipolar guides for L_EPI and the agreement.
+#[test]
+fn a_448_px_global_head_gives_a_14_by_14_rrt_with_the_epipolar_loss() {
+    let _g = SERIAL.lock();
+    let dir = tempfile::tempdir().unwrap();
+    let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
+    let cache = dir.path().join("cache");
+    let g = dir.path().join("g448");
+    let base = |out: &Path| {
+        vec![
+            "--data".to_string(),
+            s(&data).into(),
+            "--out".into(),
+            s(out).into(),
+            "--cache-dir".into(),
+            s(&cache).into(),
+        ]
+    };
+    let call = |head: &[&str], out: &Path, extra: &[&str]| {
+        let v: Vec<String> = head
+            .iter()
+            .map(|x| x.to_string())
+            .chain(base(out))
+            .chain(extra.iter().map(|x| x.to_string()))
+            .collect();
+        ok(&v.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    call(
+        &["train", "global"],
+        &g,
+        &["--epochs", "2", "--image-size", "448"],
+    );
+    let caches: Vec<String> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with("-448px.safetensors"))
+        .collect();
+    assert_eq!(caches.len(), 2, "train and test caches at 448 px");
+    let meta = json(&cache.join(format!("{}.json", caches[0])));
+    assert_eq!(
+        (meta["image_size"].as_u64(), meta["grid"].as_u64()),
+        (Some(448), Some(14))
+    );
+    assert_eq!(json(&g.join("config.json"))["data"]["image_size"], 448);
+    let r = dir.path().join("r448");
+    let g_arg = s(&g).to_string();
+    call(
+        &["train", "rerank"],
+        &r,
+        &[
+            "--global",
+            &g_arg,
+            "--epochs",
+            "1",
+            "--k",
+            "5",
+            "--epi",
+            "epi",
+            "--precision",
+            "fp32",
+        ],
+    );
+    let m = json(&r.join("metrics.json"));
+    assert_eq!(m["method"], "rrt-epi");
+    let (agree, chance) = (
+        m["epipolar_agreement"].as_f64().unwrap(),
+        m["chance_agreement"].as_f64().unwrap(),
+    );
+    assert!(agree > 0.0 && chance > 0.0 && chance < 100.0, "{m}");
+    let model = json(&r.join("model.safetensors.json"));
+    assert_eq!(model["config"]["image_size"], 448, "{model}");
+    // Sizes the backbone's stride does not divide are refused, naming the rule.
+    let err = fails(&[
+        "train",
+        "global",
+        "--data",
+        s(&data),
+        "--out",
+        s(&g),
+        "--image-size",
+        "300",
+    ]);
+    assert!(err.contains("multiple of 32"), "{err}");
+}

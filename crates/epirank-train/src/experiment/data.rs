@@ -21,6 +21,8 @@ use crate::split::{carve, sub_manifest, ValSplit};
 pub struct SettingData {
     pub setting: &'static str,
     pub masked: bool,
+    /// Network input size of the caches and models (px).
+    pub image_size: u32,
     /// The training records that train (validation instances removed).
     pub train_manifest: Manifest,
     /// The validation gallery's records: the validation images (instances
@@ -43,23 +45,35 @@ pub struct SettingData {
     pub cache_dir: PathBuf,
 }
 
-fn cache_path(cache_dir: &Path, split: &str, m: &Manifest, masked: bool) -> PathBuf {
+/// The cache of a split: named by the manifest's hash, the setting and
+/// (other than the default 224 px) the input size.
+fn cache_path(cache_dir: &Path, split: &str, m: &Manifest, masked: bool, size: u32) -> PathBuf {
     cache_dir.join(format!(
-        "{split}-{}{}.safetensors",
+        "{split}-{}{}{}.safetensors",
         &m.hash[..12],
-        if masked { "-masked" } else { "" }
+        if masked { "-masked" } else { "" },
+        if size == DEFAULT_SIZE {
+            String::new()
+        } else {
+            format!("-{size}px")
+        }
     ))
 }
 
+/// The network input size of the paper's main tables (7×7 tokens).
+const DEFAULT_SIZE: u32 = 224;
+
 impl SettingData {
     /// Reads `data/{train,test}.jsonl`, extracts (or reuses) their
-    /// pretrained Lite0 caches in `cache_dir`, and carves validation from
-    /// the training split.
+    /// pretrained Lite0 caches at `image_size` px (224: 7×7 tokens, 448:
+    /// 14×14, the appendix's high-resolution variant) in `cache_dir`, and
+    /// carves validation from the training split.
     pub fn load(
         data: &Path,
         cache_dir: &Path,
         masked: bool,
         val_split: ValSplit,
+        image_size: u32,
         device: Device,
     ) -> Result<Self> {
         let (trp, tep) = (data.join("train.jsonl"), data.join("test.jsonl"));
@@ -79,10 +93,11 @@ impl SettingData {
             (&train_manifest, &trp, "train"),
             (&test_manifest, &tep, "test"),
         ] {
-            let out = cache_path(cache_dir, split, m, masked);
+            let out = cache_path(cache_dir, split, m, masked, image_size);
             extract(&ExtractConfig {
                 masked,
                 local: true,
+                size: image_size,
                 ..ExtractConfig::new(path.clone(), out.clone(), device)
             })?;
             stores.push(out);
@@ -104,6 +119,7 @@ impl SettingData {
         Ok(Self {
             setting: if masked { "masked" } else { "full" },
             masked,
+            image_size,
             train_manifest,
             val_manifest,
             test_manifest,
@@ -124,7 +140,7 @@ impl SettingData {
 
     /// What a run's config records about the data.
     pub(crate) fn describe(&self) -> Value {
-        json!({
+        let mut v = json!({
             "setting": self.setting,
             "train_manifest": self.train_manifest.source,
             "train_hash": self.train_manifest.hash,
@@ -134,6 +150,12 @@ impl SettingData {
                 "images": self.val_queries,
             },
             "test_hash": self.test_manifest.hash,
-        })
+        });
+        // Recorded only where it is not the default, so that run folders
+        // made before the option existed still resume.
+        if self.image_size != DEFAULT_SIZE {
+            v["image_size"] = json!(self.image_size);
+        }
+        v
     }
 }

@@ -97,7 +97,7 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
 
     stage("3/4 frozen EfficientNet-Lite0 features (extracted once)");
     let mut preset = PresetName::Cpu.preset();
-    let sd = SettingData::load(&ret, &out.join("cache"), false, preset.val, cfg.device)?;
+    let sd = SettingData::load(&ret, &out.join("cache"), false, preset.val, 224, cfg.device)?;
 
     // A shipped reranker made for another test split is refused before
     // anything trains (or skipped with a note when it was not asked for).

@@ -203,7 +203,11 @@ pub fn global_model(
         }),
     )?;
     tch::manual_seed(seed as i64);
-    let mut m = RetrievalModel::new(ModelConfig::default(), sd.device());
+    let config = ModelConfig {
+        image_size: sd.image_size,
+        ..ModelConfig::default()
+    };
+    let mut m = RetrievalModel::new(config, sd.device());
     m.load_backbone(&lite0_weights()?)?;
     let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?
         .with_validation(&sd.val, sd.val_queries);

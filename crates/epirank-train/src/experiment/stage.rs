@@ -29,6 +29,9 @@ pub struct StageRun {
     pub masked: bool,
     pub preset: PresetName,
     pub seed: u64,
+    /// Network input size of a global head (224 or 448 px); an RRT stage
+    /// follows its global model's.
+    pub image_size: u32,
     /// Frozen-feature caches (shared; names carry the manifest hash).
     pub cache_dir: PathBuf,
     /// Stop after this many new epochs, as an interruption would (tests).
@@ -94,7 +97,14 @@ pub fn method_name(cfg: &RerankConfig) -> &'static str {
 pub fn train_global(r: &StageRun, cfg: &GlobalConfig) -> Result<StageOutcome> {
     let t0 = Instant::now();
     let preset = r.preset.preset();
-    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, r.device)?;
+    let sd = SettingData::load(
+        &r.data,
+        &r.cache_dir,
+        r.masked,
+        preset.val,
+        r.image_size,
+        r.device,
+    )?;
     let (m, run) = global_model(&sd, &preset, cfg, r.seed, &r.out, r.stop_after_epochs)?;
     if !run.finished() {
         return Ok(StageOutcome::Stopped);
@@ -122,9 +132,10 @@ pub fn train_rerank(
 ) -> Result<StageOutcome> {
     let t0 = Instant::now();
     let preset = r.preset.preset();
-    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, r.device)?;
     let gpath = model_of(global);
-    let gm = RetrievalModel::load(&gpath, sd.train.maps.device())?;
+    let gm = RetrievalModel::load(&gpath, r.device)?;
+    let size = gm.config.image_size;
+    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, size, r.device)?;
     let globals = Globals::of(&gm, &sd);
     let init = init.map(model_of).unwrap_or(gpath);
     let (m, run) = rrt_model(

@@ -50,6 +50,9 @@ pub struct Table1Config {
     pub rrt_epochs: Option<usize>,
     /// Precision of the RRT's training GEMMs (default: the preset's, fp32).
     pub precision: Option<Precision>,
+    /// Network input size: 224 px (7×7 tokens, the paper's Table 1) or
+    /// 448 px (14×14 tokens with 196×196 guides, its appendix).
+    pub image_size: u32,
 }
 
 /// Runs `methods` × `settings` × seeds into `out`; writes `summary.json`
@@ -75,7 +78,14 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     let mut settings = Vec::new();
     for st in &a.settings {
         let masked = *st == Setting::Masked;
-        let sd = SettingData::load(&a.data, &a.cache_dir, masked, preset.val, a.device)?;
+        let sd = SettingData::load(
+            &a.data,
+            &a.cache_dir,
+            masked,
+            preset.val,
+            a.image_size,
+            a.device,
+        )?;
         settings.push(sd.setting);
         for seed in 0..a.seeds {
             let group = a.out.join(sd.setting).join(format!("seed-{seed}"));

@@ -76,6 +76,10 @@ pub struct Table1Args {
     /// AVX-512 BF16 or AMX), fp32 elsewhere.
     #[arg(long)]
     pub precision: Option<Precision>,
+    /// Network input size: 224 (7×7 tokens, the paper's Table 1) or 448 (14×14 tokens with
+    /// 196×196 guides, its appendix); use another --out for each.
+    #[arg(long, default_value_t = 224, value_parser = crate::cmd::train::parse_image_size)]
+    pub image_size: u32,
     #[command(flatten)]
     pub device: DeviceOpts,
 }
@@ -126,6 +130,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 device,
                 rrt_epochs: a.rrt_epochs,
                 precision: Some(a.precision.unwrap_or_else(|| Precision::fast_for(device))),
+                image_size: a.image_size,
             })?;
             emit(&format!(
                 "\n{t}\nresults: {}/table1.md, {}/summary.json\n",

@@ -69,6 +69,7 @@ impl Common {
             masked: self.masked,
             preset: self.preset,
             seed: self.seed,
+            image_size: 224,
             cache_dir: self.cache_dir.clone(),
             stop_after_epochs: self.stop_after_epochs,
             device: self.device.resolve()?,
@@ -80,6 +81,10 @@ impl Common {
 struct GlobalArgs {
     #[command(flatten)]
     c: Common,
+    /// Network input size: 224 (7×7 tokens) or 448 (14×14, the paper's appendix). An RRT
+    /// trained on this head (`train rerank --global`) follows it.
+    #[arg(long, default_value_t = 224, value_parser = parse_image_size)]
+    image_size: u32,
 }
 
 #[derive(Args)]
@@ -137,6 +142,20 @@ struct RerankArgs {
     precision: Option<Precision>,
 }
 
+/// `--image-size`: a network input the backbone's stride 32 divides, from
+/// 64 to 1024 px (224: 7×7 tokens, 448: 14×14).
+pub(crate) fn parse_image_size(s: &str) -> std::result::Result<u32, String> {
+    let v: u32 = s
+        .parse()
+        .map_err(|_| format!("{s:?} is not a size in pixels"))?;
+    if !(64..=1024).contains(&v) || !v.is_multiple_of(32) {
+        return Err(format!(
+            "{v} px: the input size must be a multiple of 32 between 64 and 1024 (224: 7×7 tokens, 448: 14×14)"
+        ));
+    }
+    Ok(v)
+}
+
 /// Replaces `field` with the override when one was given.
 fn set<T>(field: &mut T, value: Option<T>) {
     if let Some(v) = value {
@@ -146,14 +165,18 @@ fn set<T>(field: &mut T, value: Option<T>) {
 
 pub fn run(args: TrainArgs) -> Result<()> {
     let (out, outcome) = match args.command {
-        TrainCommand::Global(GlobalArgs { c }) => {
+        TrainCommand::Global(GlobalArgs { c, image_size }) => {
             let mut cfg = c.preset.preset().global;
             if let Some(e) = c.epochs {
                 cfg.optim = cfg.optim.stretched(cfg.epochs, e);
             }
             set(&mut cfg.epochs, c.epochs);
             set(&mut cfg.optim.lr, c.lr);
-            (c.out.clone(), train_global(&c.stage_run()?, &cfg)?)
+            let run = StageRun {
+                image_size,
+                ..c.stage_run()?
+            };
+            (c.out.clone(), train_global(&run, &cfg)?)
         }
         TrainCommand::Rerank(a) => {
             let c = &a.c;
