@@ -10,6 +10,16 @@
 //! into its own error type.
 
 use std::io::Write;
+
+/// Whether `name` is a plain file stem — ASCII letters, digits, `-` and
+/// `_`, not empty — so that a name read from a file (an index segment, a
+/// run's selection) can only ever name a file inside its own folder.
+pub fn is_plain_name(name: &str) -> bool {
+    !name.is_empty()
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
 use std::path::{Path, PathBuf};
 
 /// A write that failed; names the file it was writing.

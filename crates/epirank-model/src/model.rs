@@ -23,6 +23,9 @@ use crate::weights::{load_strict, save_atomic, LoadOptions, WeightsError};
 /// Width of the global descriptor and of the local tokens (paper: m = 128).
 pub const EMBED_DIM: i64 = 128;
 
+/// The network input side of the paper's main tables (7×7 tokens).
+pub const DEFAULT_IMAGE_SIZE: u32 = 224;
+
 /// Everything needed to rebuild a model; stored in checkpoint sidecars.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
@@ -39,7 +42,7 @@ impl Default for ModelConfig {
             backbone: BackboneKind::Lite0 {
                 tap: Lite0Tap::Blocks,
             },
-            image_size: 224,
+            image_size: DEFAULT_IMAGE_SIZE,
             rrt: RrtConfig::paper(),
         }
     }

@@ -237,11 +237,7 @@ pub fn read_info(dir: &Path) -> Result<IndexInfo> {
         );
     }
     for s in &info.segments {
-        let plain = !s.name.is_empty()
-            && s.name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-        if !plain {
+        if !epirank_fs::is_plain_name(&s.name) {
             bail!(
                 "{}: segment name {:?} is not a file stem inside the index folder; the index is damaged: rebuild it",
                 p.display(),

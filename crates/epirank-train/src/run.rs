@@ -174,11 +174,7 @@ impl RunDir {
             named("best", b, self.best_path(b.epoch))?;
         }
         for (name, b) in &st.alt_best {
-            let plain = !name.is_empty()
-                && name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-            if !plain {
+            if !epirank_fs::is_plain_name(name) {
                 bail!("selection name {name:?} is not a plain name");
             }
             named(
@@ -1043,15 +1039,21 @@ mod tests {
 
         const FILES: [&str; 3] = ["config.json", "state.json", "log.jsonl"];
 
+        /// The toy task with a validation score per epoch (so the run has
+        /// a best and an alternative selection).
+        fn validated_toy() -> Toy {
+            Toy {
+                val_scores: Some(vec![1.0, 2.0, 3.0]),
+                ..toy(None)
+            }
+        }
+
         /// A run of 3 epochs with validation interrupted after 2, in
         /// `root/run`, beside a valid checkpoint `root/outside.safetensors`
         /// that a hostile path could name.
         fn interrupted(root: &Path) -> PathBuf {
             let run = root.join("run");
-            let mut t = Toy {
-                val_scores: Some(vec![1.0, 2.0, 3.0]),
-                ..toy(None)
-            };
+            let mut t = validated_toy();
             let rd = RunDir::open(&run, &json!({"what": "hostile"})).unwrap();
             fit(&rd, &mut model(), &mut t, &spec(3, Some(2)), "h").unwrap();
             std::fs::copy(
@@ -1150,10 +1152,7 @@ mod tests {
             std::fs::write(run.join(name), bytes(&valid)).unwrap();
             let before = listing(root.path());
             let outside = std::fs::read(root.path().join("outside.safetensors")).unwrap();
-            let mut t = Toy {
-                val_scores: Some(vec![1.0, 2.0, 3.0]),
-                ..toy(None)
-            };
+            let mut t = validated_toy();
             let r = RunDir::open(&run, &json!({"what": "hostile"}))
                 .and_then(|rd| fit(&rd, &mut model(), &mut t, &spec(3, None), "h").map(|_| rd));
             match r {
@@ -1222,10 +1221,7 @@ mod tests {
                 let text = std::fs::read_to_string(run.join("state.json")).unwrap();
                 std::fs::write(run.join("state.json"), edit_state(&text, field, value)).unwrap();
                 let rd = RunDir::open(&run, &json!({"what": "hostile"})).unwrap();
-                let mut t = Toy {
-                    val_scores: Some(vec![1.0, 2.0, 3.0]),
-                    ..toy(None)
-                };
+                let mut t = validated_toy();
                 let e = format!(
                     "{:#}",
                     fit(&rd, &mut model(), &mut t, &spec(3, None), "h").unwrap_err()

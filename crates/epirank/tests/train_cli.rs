@@ -419,30 +419,21 @@ fn a_448_px_global_head_gives_a_14_by_14_rrt_with_the_epipolar_loss() {
     let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
     let cache = dir.path().join("cache");
     let g = dir.path().join("g448");
-    let base = |out: &Path| {
-        vec![
-            "--data".to_string(),
-            s(&data).into(),
-            "--out".into(),
-            s(out).into(),
-            "--cache-dir".into(),
-            s(&cache).into(),
-        ]
-    };
-    let call = |head: &[&str], out: &Path, extra: &[&str]| {
-        let v: Vec<String> = head
-            .iter()
-            .map(|x| x.to_string())
-            .chain(base(out))
-            .chain(extra.iter().map(|x| x.to_string()))
-            .collect();
-        ok(&v.iter().map(String::as_str).collect::<Vec<_>>())
-    };
-    call(
-        &["train", "global"],
-        &g,
-        &["--epochs", "2", "--image-size", "448"],
-    );
+    let (d, c) = (s(&data), s(&cache));
+    ok(&[
+        "train",
+        "global",
+        "--data",
+        d,
+        "--out",
+        s(&g),
+        "--cache-dir",
+        c,
+        "--epochs",
+        "2",
+        "--image-size",
+        "448",
+    ]);
     let caches: Vec<String> = std::fs::read_dir(&cache)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
@@ -456,23 +447,26 @@ fn a_448_px_global_head_gives_a_14_by_14_rrt_with_the_epipolar_loss() {
     );
     assert_eq!(json(&g.join("config.json"))["data"]["image_size"], 448);
     let r = dir.path().join("r448");
-    let g_arg = s(&g).to_string();
-    call(
-        &["train", "rerank"],
-        &r,
-        &[
-            "--global",
-            &g_arg,
-            "--epochs",
-            "1",
-            "--k",
-            "5",
-            "--epi",
-            "epi",
-            "--precision",
-            "fp32",
-        ],
-    );
+    ok(&[
+        "train",
+        "rerank",
+        "--data",
+        d,
+        "--out",
+        s(&r),
+        "--cache-dir",
+        c,
+        "--global",
+        s(&g),
+        "--epochs",
+        "1",
+        "--k",
+        "5",
+        "--epi",
+        "epi",
+        "--precision",
+        "fp32",
+    ]);
     let m = json(&r.join("metrics.json"));
     assert_eq!(m["method"], "rrt-epi");
     let (agree, chance) = (

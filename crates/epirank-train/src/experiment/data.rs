@@ -13,6 +13,7 @@ use tch::Device;
 use crate::cache::FeatureCache;
 use crate::extract::{extract, ExtractConfig};
 use crate::split::{carve, sub_manifest, ValSplit};
+use epirank_model::model::DEFAULT_IMAGE_SIZE;
 
 /// A dataset folder (train.jsonl, test.jsonl) in one setting, with the
 /// frozen-backbone caches of its parts: the training split less the
@@ -52,16 +53,13 @@ fn cache_path(cache_dir: &Path, split: &str, m: &Manifest, masked: bool, size: u
         "{split}-{}{}{}.safetensors",
         &m.hash[..12],
         if masked { "-masked" } else { "" },
-        if size == DEFAULT_SIZE {
+        if size == DEFAULT_IMAGE_SIZE {
             String::new()
         } else {
             format!("-{size}px")
         }
     ))
 }
-
-/// The network input size of the paper's main tables (7×7 tokens).
-const DEFAULT_SIZE: u32 = 224;
 
 impl SettingData {
     /// Reads `data/{train,test}.jsonl`, extracts (or reuses) their
@@ -153,7 +151,7 @@ impl SettingData {
         });
         // Recorded only where it is not the default, so that run folders
         // made before the option existed still resume.
-        if self.image_size != DEFAULT_SIZE {
+        if self.image_size != DEFAULT_IMAGE_SIZE {
             v["image_size"] = json!(self.image_size);
         }
         v

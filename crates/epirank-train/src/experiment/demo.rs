@@ -18,6 +18,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use epirank_data::co3d_retrieve::{build_co3d_retrieve, Co3dRetrieveOptions};
 use epirank_data::synth::{self, SynthParams};
+use epirank_model::model::DEFAULT_IMAGE_SIZE;
 use epirank_model::precision::Precision;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
@@ -97,7 +98,14 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
 
     stage("3/4 frozen EfficientNet-Lite0 features (extracted once)");
     let mut preset = PresetName::Cpu.preset();
-    let sd = SettingData::load(&ret, &out.join("cache"), false, preset.val, 224, cfg.device)?;
+    let sd = SettingData::load(
+        &ret,
+        &out.join("cache"),
+        false,
+        preset.val,
+        DEFAULT_IMAGE_SIZE,
+        cfg.device,
+    )?;
 
     // A shipped reranker made for another test split is refused before
     // anything trains (or skipped with a note when it was not asked for).

@@ -29,9 +29,6 @@ pub struct StageRun {
     pub masked: bool,
     pub preset: PresetName,
     pub seed: u64,
-    /// Network input size of a global head (224 or 448 px); an RRT stage
-    /// follows its global model's.
-    pub image_size: u32,
     /// Frozen-feature caches (shared; names carry the manifest hash).
     pub cache_dir: PathBuf,
     /// Stop after this many new epochs, as an interruption would (tests).
@@ -93,8 +90,9 @@ pub fn method_name(cfg: &RerankConfig) -> &'static str {
     }
 }
 
-/// Trains the global head with `cfg` and evaluates it.
-pub fn train_global(r: &StageRun, cfg: &GlobalConfig) -> Result<StageOutcome> {
+/// Trains the global head with `cfg` at `image_size` px (224: 7×7 tokens,
+/// 448: 14×14; an RRT trained on it follows its size) and evaluates it.
+pub fn train_global(r: &StageRun, cfg: &GlobalConfig, image_size: u32) -> Result<StageOutcome> {
     let t0 = Instant::now();
     let preset = r.preset.preset();
     let sd = SettingData::load(
@@ -102,7 +100,7 @@ pub fn train_global(r: &StageRun, cfg: &GlobalConfig) -> Result<StageOutcome> {
         &r.cache_dir,
         r.masked,
         preset.val,
-        r.image_size,
+        image_size,
         r.device,
     )?;
     let (m, run) = global_model(&sd, &preset, cfg, r.seed, &r.out, r.stop_after_epochs)?;

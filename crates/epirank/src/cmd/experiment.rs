@@ -78,7 +78,7 @@ pub struct Table1Args {
     pub precision: Option<Precision>,
     /// Network input size: 224 (7×7 tokens, the paper's Table 1) or 448 (14×14 tokens with
     /// 196×196 guides, its appendix); use another --out for each.
-    #[arg(long, default_value_t = 224, value_parser = crate::cmd::train::parse_image_size)]
+    #[arg(long, default_value_t = epirank_model::model::DEFAULT_IMAGE_SIZE, value_parser = crate::cmd::train::parse_image_size)]
     pub image_size: u32,
     #[command(flatten)]
     pub device: DeviceOpts,

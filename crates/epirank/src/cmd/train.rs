@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
+use epirank_model::model::DEFAULT_IMAGE_SIZE;
 use epirank_model::precision::Precision;
 use epirank_train::experiment::{
     rerank_config, train_global, train_rerank, PresetName, StageOutcome, StageRun,
@@ -69,7 +70,6 @@ impl Common {
             masked: self.masked,
             preset: self.preset,
             seed: self.seed,
-            image_size: 224,
             cache_dir: self.cache_dir.clone(),
             stop_after_epochs: self.stop_after_epochs,
             device: self.device.resolve()?,
@@ -83,7 +83,7 @@ struct GlobalArgs {
     c: Common,
     /// Network input size: 224 (7×7 tokens) or 448 (14×14, the paper's appendix). An RRT
     /// trained on this head (`train rerank --global`) follows it.
-    #[arg(long, default_value_t = 224, value_parser = parse_image_size)]
+    #[arg(long, default_value_t = DEFAULT_IMAGE_SIZE, value_parser = parse_image_size)]
     image_size: u32,
 }
 
@@ -172,11 +172,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
             set(&mut cfg.epochs, c.epochs);
             set(&mut cfg.optim.lr, c.lr);
-            let run = StageRun {
-                image_size,
-                ..c.stage_run()?
-            };
-            (c.out.clone(), train_global(&run, &cfg)?)
+            (
+                c.out.clone(),
+                train_global(&c.stage_run()?, &cfg, image_size)?,
+            )
         }
         TrainCommand::Rerank(a) => {
             let c = &a.c;
