@@ -492,8 +492,8 @@ pub struct AccuracyOptions {
     pub tolerance: f64,
     /// At most this many pairs per target (one per instance, in manifest order).
     pub pairs: usize,
-    /// Black out the background with the masks (the masked setting; fill is
-    /// the ImageNet mean colour as in the image pipeline).
+    /// Fill the background with the ImageNet mean colour through the masks
+    /// (the masked setting, as in the image pipeline).
     pub masked: bool,
     /// Guide grid side for the guide-coverage measure.
     pub grid: usize,
@@ -576,7 +576,7 @@ pub fn accuracy(
             secs: 0.0,
         })
         .collect();
-    let norm_fill = [124u8, 116, 104];
+    let norm_fill = crate::pipeline::IMAGENET.mean_colour();
     let load = |seq: &str, category: &str, f: &FrameAnnotation| -> Result<image::GrayImage> {
         let path = root.join(&f.image.path);
         let mask = if options.masked {

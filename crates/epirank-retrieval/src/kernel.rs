@@ -100,8 +100,11 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
 
 /// Dot product of two equal-length slices with the arithmetic of
 /// [`Kernel::detect`]: the similarity the evaluation uses for this pair.
+/// The kernel is detected on the first call and kept for the process (the
+/// environment is read once, not per pair).
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    Kernel::detect().dot(a, b)
+    static KERNEL: std::sync::OnceLock<Kernel> = std::sync::OnceLock::new();
+    KERNEL.get_or_init(Kernel::detect).dot(a, b)
 }
 
 /// Packs `n` row-major descriptors of dimension `dim` into panels of

@@ -267,7 +267,7 @@ pub fn bench_knn(
     let exact_batch_ms = median(times);
     let exact_ms = exact_batch_ms / queries as f64;
     if let Some(dir) = save {
-        save_knn(dir, &index.global, &qs, &exact, dim, k)?;
+        save_knn(dir, index.global(), &qs, &exact, dim, k)?;
     }
     let (build_s, ann_ms, recall) = if approximate {
         let t0 = Instant::now();

@@ -484,8 +484,9 @@ pub struct Index {
     pub info: IndexInfo,
     /// Every image, in index order.
     pub records: Vec<ManifestRecord>,
-    /// `[n, dim]` row-major, L2-normalised.
-    pub global: Vec<f32>,
+    /// `[n, dim]` row-major, L2-normalised; read through [`Index::global`]
+    /// (private: the packed copy for exact search is made from it once).
+    global: Vec<f32>,
     /// `[n, s², 128]` f32 on the CPU, where the model has a local head.
     pub local: Option<Tensor>,
     by_path: HashMap<String, usize>,
@@ -498,6 +499,11 @@ pub struct Index {
 }
 
 impl Index {
+    /// The global descriptors, `[n, dim]` row-major, L2-normalised.
+    pub fn global(&self) -> &[f32] {
+        &self.global
+    }
+
     /// The global descriptors packed for exact search (validated and packed
     /// on the first call).
     pub fn packed(&self) -> Result<&epirank_retrieval::PackedGallery> {
@@ -552,21 +558,10 @@ impl Index {
             records.extend(recs);
         }
         let local = (info.local && !locals.is_empty()).then(|| Tensor::cat(&locals, 0));
-        let by_path = records
-            .iter()
-            .enumerate()
-            .map(|(i, r)| (r.path.clone(), i))
-            .collect();
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            info,
-            records,
-            global,
-            local,
-            by_path,
-            ann: None,
-            exact: std::sync::OnceLock::new(),
-        })
+        let mut ix = Self::from_parts(info, records, global, local)
+            .with_context(|| format!("{}: the index is damaged: rebuild it", dir.display()))?;
+        ix.dir = dir.to_path_buf();
+        Ok(ix)
     }
 
     /// An in-memory index of given parts (benchmarks and tests): `global`

@@ -49,7 +49,7 @@ impl Query {
         let d = index.info.dim;
         Self {
             name,
-            global: index.global[i * d..(i + 1) * d].to_vec(),
+            global: index.global()[i * d..(i + 1) * d].to_vec(),
             local: index.local.as_ref().map(|l| l.get(i as i64)),
             in_index: Some(i),
         }
@@ -230,7 +230,7 @@ pub fn search(
                         .into_iter()
                         .map(|j| {
                             let r = j as usize * dim..(j as usize + 1) * dim;
-                            (j, epirank_retrieval::dot(&query.global, &index.global[r]))
+                            (j, epirank_retrieval::dot(&query.global, &index.global()[r]))
                         })
                         .collect();
                     if let Some(i) = scored.iter().position(|s| !s.1.is_finite()) {

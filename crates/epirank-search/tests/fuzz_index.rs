@@ -62,7 +62,7 @@ fn survives(dir: &Path, text: &[u8]) {
                 "the error names no file of the index: {e}"
             );
         }
-        Ok(Ok(ix)) => assert_eq!(ix.global.len(), ix.len() * ix.info.dim),
+        Ok(Ok(ix)) => assert_eq!(ix.global().len(), ix.len() * ix.info.dim),
     }
 }
 

@@ -53,7 +53,7 @@ fn killed_index_resumes_to_the_same_index() {
 
     let (ia, ib) = (Index::open(&a).unwrap(), Index::open(&b).unwrap());
     assert_eq!(ia.records, ib.records);
-    assert_eq!(ia.global, ib.global);
+    assert_eq!(ia.global(), ib.global());
     assert_eq!(ia.info, ib.info);
     assert!(
         ia.local.is_none(),

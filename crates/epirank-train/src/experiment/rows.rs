@@ -66,6 +66,23 @@ impl Method {
         Method::RrtFusedEpi,
     ];
 
+    /// The order `experiment table1` runs the rows in, each over all seeds
+    /// before the next: the cheap rows first, so that a run stopped part way
+    /// leaves whole rows (every seed) rather than whole seeds. Each row trains
+    /// what it builds on (the global head, `rrt-frozen`) when it is missing.
+    pub const RUN_ORDER: [Method; 10] = [
+        Method::GlobalPretrained,
+        Method::GlobalTrained,
+        Method::RrtFrozen,
+        Method::RrtFused,
+        Method::RrtFinetune,
+        Method::RrtEpeOracle,
+        Method::RrtEpe,
+        Method::RrtEpi,
+        Method::RrtFusedEpi,
+        Method::RrtMaxepi,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             Method::GlobalPretrained => "global-pretrained",
@@ -675,6 +692,25 @@ fn rrt_row(
 mod tests {
     use super::*;
     use crate::experiment::PresetName;
+
+    #[test]
+    fn run_order_is_every_row_once_and_each_after_what_it_builds_on() {
+        let mut a: Vec<_> = Method::RUN_ORDER.iter().map(|m| m.name()).collect();
+        let mut b: Vec<_> = Method::ALL.iter().map(|m| m.name()).collect();
+        a.sort_unstable();
+        b.sort_unstable();
+        assert_eq!(a, b);
+        let at = |m: Method| Method::RUN_ORDER.iter().position(|&x| x == m).unwrap();
+        for m in Method::RUN_ORDER {
+            if m.rrt_config(&PresetName::Cpu.preset()).is_some() {
+                assert!(at(m) > at(Method::GlobalTrained), "{}", m.name());
+            }
+        }
+        assert!(at(Method::RrtFused) > at(Method::RrtFrozen));
+        assert!(at(Method::RrtFinetune) > at(Method::RrtFrozen));
+        assert!(at(Method::RrtEpe) > at(Method::RrtEpeOracle));
+        assert!(at(Method::RrtFusedEpi) > at(Method::RrtEpi));
+    }
 
     #[test]
     fn rows_have_equal_rrt_budgets() {

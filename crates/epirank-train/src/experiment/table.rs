@@ -55,7 +55,8 @@ pub struct Table1Config {
     pub image_size: u32,
 }
 
-/// Runs `methods` × `settings` × seeds into `out`; writes `summary.json`
+/// Runs `methods` × `settings` × seeds into `out` (per setting, each row
+/// over every seed, cheap rows first); writes `summary.json`
 /// and `table1.md`; returns the table.
 pub fn table1(a: &Table1Config) -> Result<String> {
     let t0 = Instant::now();
@@ -63,9 +64,9 @@ pub fn table1(a: &Table1Config) -> Result<String> {
         bail!("--seeds must be at least 1");
     }
     let methods: Vec<Method> = if a.methods.is_empty() {
-        Method::ALL.to_vec()
+        Method::RUN_ORDER.to_vec()
     } else {
-        Method::ALL
+        Method::RUN_ORDER
             .into_iter()
             .filter(|m| a.methods.contains(m))
             .collect()
@@ -87,9 +88,10 @@ pub fn table1(a: &Table1Config) -> Result<String> {
             a.device,
         )?;
         settings.push(sd.setting);
-        for seed in 0..a.seeds {
-            let group = a.out.join(sd.setting).join(format!("seed-{seed}"));
-            for &m in &methods {
+        // Rows outer, seeds inner: see `Method::RUN_ORDER`.
+        for &m in &methods {
+            for seed in 0..a.seeds {
+                let group = a.out.join(sd.setting).join(format!("seed-{seed}"));
                 rows.push(run_row(&sd, &preset, m, seed, &group)?);
             }
         }
