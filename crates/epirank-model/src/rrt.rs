@@ -180,11 +180,21 @@ impl SelfAttention {
         // fp32 only: on the CPU its bf16 backward is 2.5× slower than the
         // explicit product's (measured on the training step, 32 pairs).
         let (out, raw) = if scores || kind != Kind::Float {
-            // The raw logits (what the Epipolar Loss reads) and their
-            // softmax in fp32 whatever the GEMMs' kind.
-            let raw = q.matmul(&k.transpose(-2, -1)).to_kind(Kind::Float) / (dh as f64).sqrt();
-            let p = raw.softmax(-1, Kind::Float).to_kind(kind);
-            (p.matmul(&v), scores.then_some(raw))
+            // q scaled before the product (as nn.MultiheadAttention does:
+            // [B, H, L, d_h] values instead of [B, H, L, L]).
+            let logits = (q * (1.0 / (dh as f64).sqrt())).matmul(&k.transpose(-2, -1));
+            if scores {
+                // The raw logits (what the Epipolar Loss reads) and their
+                // softmax in fp32 whatever the GEMMs' kind.
+                let raw = logits.to_kind(Kind::Float);
+                let p = raw.softmax(-1, Kind::Float).to_kind(kind);
+                (p.matmul(&v), Some(raw))
+            } else {
+                // Nobody reads these logits: libtorch's softmax takes the
+                // bf16 product and accumulates in fp32 itself, without the
+                // fp32 copies in and out.
+                (logits.softmax(-1, kind).matmul(&v), None)
+            }
         } else {
             (fused_attention(&q, &k, &v), None)
         };

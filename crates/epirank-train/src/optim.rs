@@ -150,15 +150,13 @@ impl Optimizer {
         if grads.is_empty() {
             return 0.0;
         }
+        // As torch.nn.utils.clip_grad_norm_: the norm of the per-tensor
+        // norms (one reduction per parameter, no squared copies).
         let total = tch::no_grad(|| {
-            grads
-                .iter()
-                .map(|g| g.pow_tensor_scalar(2).sum(Kind::Double))
-                .fold(
-                    Tensor::zeros([], (Kind::Double, grads[0].device())),
-                    |a, b| a + b,
-                )
-                .sqrt()
+            let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
+            Tensor::stack(&norms, 0)
+                .to_kind(Kind::Double)
+                .norm()
                 .double_value(&[])
         });
         if let Some(max) = self.spec.clip_norm {
@@ -193,14 +191,17 @@ impl Optimizer {
                             st.push(p.zeros_like());
                             st.push(p.zeros_like());
                         }
-                        let _ = st[0].g_mul_scalar_(beta1).g_add_(&(&g * (1.0 - beta1)));
+                        // PyTorch's single-tensor Adam, in place where tch
+                        // allows (3 temporaries per parameter instead of 8).
+                        let _ = st[0].lerp_(&g, 1.0 - beta1);
                         let _ = st[1]
                             .g_mul_scalar_(beta2)
-                            .g_add_(&(&g * &g * (1.0 - beta2)));
+                            .addcmul_(&(&g * (1.0 - beta2)), &g);
                         let c1 = 1.0 - beta1.powi(t as i32);
                         let c2 = 1.0 - beta2.powi(t as i32);
-                        let denom = st[1].sqrt() / c2.sqrt() + eps;
-                        let _ = p.g_sub_(&(&st[0] / denom * (lr / c1)));
+                        let mut denom = st[1].sqrt();
+                        let _ = denom.g_div_scalar_(c2.sqrt()).g_add_scalar_(eps);
+                        let _ = p.addcdiv_(&(&st[0] * (-lr / c1)), &denom);
                     }
                     Rule::Sgd { momentum, nesterov } => {
                         let d = if momentum != 0.0 {
