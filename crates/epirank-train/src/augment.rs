@@ -95,6 +95,18 @@ pub fn backbone_fingerprint(model: &RetrievalModel) -> Result<String> {
     Ok(d.iter().take(8).map(|b| format!("{b:02x}")).collect())
 }
 
+/// [`backbone_fingerprint`] of the installed ImageNet Lite0 weights (what
+/// every frozen-feature cache comes through unless a finetuned backbone is
+/// named).
+pub fn lite0_fingerprint() -> Result<String> {
+    let mut m = RetrievalModel::new(
+        epirank_model::model::ModelConfig::default(),
+        tch::Device::Cpu,
+    );
+    m.load_backbone(&crate::extract::lite0_weights()?)?;
+    backbone_fingerprint(&m)
+}
+
 /// The default folder of the augmentation cache of `manifest`.
 pub fn aug_cache_dir(
     cache_dir: &Path,

@@ -36,13 +36,14 @@ pub struct FeatureCache {
 }
 
 impl FeatureCache {
-    /// Loads the cache of `manifest` from a store extracted with `--local`.
+    /// Loads the cache of `manifest` from a store extracted with `--local`
+    /// from a frozen backbone (`--model pretrained` or `backbone:CKPT`).
     pub fn load(manifest: &Manifest, store: &Path, device: Device) -> Result<Self> {
         let meta = epirank_retrieval::store::read_meta(store)?;
         epirank_retrieval::store::check_store(store, &meta, &manifest.hash, None)?;
-        if !meta.model_hash.starts_with("pretrained") {
+        if !meta.model_hash.starts_with("pretrained") && !meta.model_hash.starts_with("backbone-") {
             bail!(
-                "{}: the cache must be extracted with --model pretrained --local (found model {})",
+                "{}: the cache must be extracted with --model pretrained (or backbone:CKPT) --local (found model {})",
                 store.display(),
                 meta.model_hash
             );

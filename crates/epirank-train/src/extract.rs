@@ -7,8 +7,12 @@
 //! the shipped EfficientNet-Lite0 (the backbone map is the local tokens,
 //! its average-pooled, L2-normalised map the global descriptor);
 //! `resnet50:WEIGHTS` is the same with the paper's ResNet-50 from a
-//! user-supplied torchvision checkpoint; a checkpoint path (or a shipped
-//! reranker, [`crate::shipped`]) uses a trained model's heads (`remap`,
+//! user-supplied torchvision checkpoint; `backbone:CKPT` is the same with
+//! the backbone of a trained checkpoint (one finetuned by `train global
+//! --finetune-backbone`; the store is named by the backbone's fingerprint,
+//! so the frozen-feature caches of an RRT on that backbone cannot be mixed
+//! up with the ImageNet ones); a checkpoint path (or a shipped reranker,
+//! [`crate::shipped`]) uses a trained model's heads (`remap`,
 //! `remap_local`).
 //!
 //! Finished chunks are kept in `<out>.partial/` and a re-run with the same
@@ -29,6 +33,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{Device, Kind, Tensor};
 
+use crate::augment::backbone_fingerprint;
 use crate::cache::{load_job, normalization};
 use crate::output::{emit, write_atomic};
 
@@ -149,6 +154,11 @@ impl Extractor {
             let mut model = RetrievalModel::new(config, device);
             model.load_backbone(&w)?;
             let model_hash = format!("pretrained-resnet50-{}", &sha256_file(&w)?[..16]);
+            Ok(Self::with_fused(model, true, model_hash))
+        } else if let Some(p) = spec.strip_prefix("backbone:") {
+            let mut model = RetrievalModel::load(Path::new(p), device)?;
+            model.config.image_size = size;
+            let model_hash = format!("backbone-{}", backbone_fingerprint(&model)?);
             Ok(Self::with_fused(model, true, model_hash))
         } else {
             let p = PathBuf::from(spec);

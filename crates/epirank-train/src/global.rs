@@ -3,6 +3,14 @@
 //! pooled frozen maps ([`crate::cache::FeatureCache`]). Its descriptors
 //! rank the test split (the "global" rows of Table 1) and give the RRT its
 //! hard negatives and its candidates.
+//!
+//! With `finetune_backbone` ([`GlobalImageTask`], issue #10's lever d and
+//! the paper's "R50 (trained)", which trains the whole network) the
+//! backbone trains too, on images under the training augmentation
+//! (random-resized crop + flip, freshly drawn every step), starting from a
+//! head trained on the frozen maps. An RRT on such a global model then
+//! caches its frozen maps through the finetuned backbone
+//! ([`crate::experiment::SettingData::load_through`]).
 
 use anyhow::{bail, Result};
 use epirank_model::loss::{contrastive_loss, CONTRASTIVE_TEMPERATURE};
@@ -14,7 +22,11 @@ use serde::{Deserialize, Serialize};
 use tch::nn::Module;
 use tch::Tensor;
 
-use crate::cache::{index, instances_of, FeatureCache};
+use epirank_data::manifest::Manifest;
+use epirank_data::pipeline::{load_sample, Normalization};
+use rand::Rng;
+
+use crate::cache::{backbone_cache, index, instances_of, load_job, FeatureCache};
 use crate::optim::OptimSpec;
 use crate::run::{StepLoss, Task, Validation};
 
@@ -25,6 +37,11 @@ pub struct GlobalConfig {
     /// Instances per batch `P` (2 views each).
     pub instances_per_batch: usize,
     pub optim: OptimSpec,
+    /// Train the backbone with the head, on augmented images
+    /// ([`GlobalImageTask`]); recorded only when on, so that run folders
+    /// made before the option existed still resume.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub finetune_backbone: bool,
 }
 
 /// The batch-wise contrastive loss on the global head over cached pooled
@@ -40,13 +57,7 @@ pub struct GlobalTask {
 
 impl GlobalTask {
     pub fn new(cache: &FeatureCache, instances_per_batch: usize) -> Result<Self> {
-        let instances: Vec<Vec<usize>> = instances_of(&cache.labels)
-            .into_iter()
-            .filter(|v| v.len() >= 2)
-            .collect();
-        if instances.len() < 2 {
-            bail!("the training split has {} instances with ≥ 2 views; the contrastive loss needs at least 2", instances.len());
-        }
+        let instances = trainable_instances(&cache.labels)?;
         Ok(Self {
             pooled: cache.pooled(),
             instances,
@@ -66,6 +77,160 @@ impl GlobalTask {
     }
 }
 
+/// Batches of `p` instances × 2 random views (indices, labels), every
+/// instance with ≥ 2 views once per epoch.
+fn instance_batches(
+    instances: &[Vec<usize>],
+    p: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(Vec<usize>, Vec<i64>)> {
+    let mut order: Vec<usize> = (0..instances.len()).collect();
+    order.shuffle(rng);
+    order
+        .chunks(p)
+        .filter(|c| c.len() >= 2)
+        .map(|chunk| {
+            let mut ix = Vec::new();
+            let mut lab = Vec::new();
+            for &k in chunk {
+                ix.extend(instances[k].choose_multiple(rng, 2).copied());
+                lab.extend([k as i64, k as i64]);
+            }
+            (ix, lab)
+        })
+        .collect()
+}
+
+/// Instances with ≥ 2 views of `labels`, refusing a split with fewer than
+/// two of them.
+fn trainable_instances(labels: &[u32]) -> Result<Vec<Vec<usize>>> {
+    let instances: Vec<Vec<usize>> = instances_of(labels)
+        .into_iter()
+        .filter(|v| v.len() >= 2)
+        .collect();
+    if instances.len() < 2 {
+        bail!("the training split has {} instances with ≥ 2 views; the contrastive loss needs at least 2", instances.len());
+    }
+    Ok(instances)
+}
+
+/// R@1 / mAP validation of global descriptors `d` (`[N, D]`) whose first
+/// `queries` rows query the whole gallery.
+fn validate_descriptors(d: &Tensor, labels: &[u32], queries: usize) -> Result<Validation> {
+    let dim = d.size()[1] as usize;
+    let dv = Vec::<f32>::try_from(d.to_device(tch::Device::Cpu).flatten(0, -1))?;
+    let ranks = epirank_retrieval::descriptor_ranks(&dv, dim, labels, None)?;
+    let m = Metrics::from_ranks(&ranks[..queries], &[1, 10])?;
+    Ok(Validation {
+        terms: vec![("R@1", 100.0 * m.r_at_k[0].1), ("mAP", 100.0 * m.map)],
+        score: selection_score(&m),
+        alt: vec![],
+    })
+}
+
+/// The images of a split for [`GlobalImageTask`].
+pub struct ImageSplit<'a> {
+    pub manifest: &'a Manifest,
+    pub masked: bool,
+    pub norm: Normalization,
+    pub size: u32,
+}
+
+/// The global contrastive loss with the backbone in the loop (lever d):
+/// batches of `P` instances × 2 views, each view a fresh random-resized
+/// crop + flip of its image; BatchNorm statistics stay frozen (as the RRT's
+/// finetune stage), the weights train. Validation re-extracts its gallery
+/// through the backbone as it is after the epoch.
+pub struct GlobalImageTask<'a> {
+    train: ImageSplit<'a>,
+    instances: Vec<Vec<usize>>,
+    p: usize,
+    val: Option<(ImageSplit<'a>, usize)>,
+}
+
+impl<'a> GlobalImageTask<'a> {
+    pub fn new(train: ImageSplit<'a>, instances_per_batch: usize) -> Result<Self> {
+        let instances = trainable_instances(&train.manifest.instance_labels())?;
+        Ok(Self {
+            train,
+            instances,
+            p: instances_per_batch.max(2),
+            val: None,
+        })
+    }
+
+    /// Validates every epoch on the gallery `val` (its first `queries`
+    /// images query).
+    pub fn with_validation(mut self, val: ImageSplit<'a>, queries: usize) -> Self {
+        if queries > 0 {
+            self.val = Some((val, queries));
+        }
+        self
+    }
+}
+
+impl Task for GlobalImageTask<'_> {
+    /// Images, labels, augmentation seeds.
+    type Batch = (Vec<usize>, Vec<i64>, Vec<u64>);
+
+    fn batches(&mut self, _epoch: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Self::Batch>> {
+        Ok(instance_batches(&self.instances, self.p, rng)
+            .into_iter()
+            .map(|(ix, lab)| {
+                let seeds = ix.iter().map(|_| rng.gen()).collect();
+                (ix, lab, seeds)
+            })
+            .collect())
+    }
+
+    fn validate(&mut self, model: &RetrievalModel) -> Result<Option<Validation>> {
+        let Some((val, queries)) = &self.val else {
+            return Ok(None);
+        };
+        let cache = backbone_cache(model, val.manifest, val.masked, "validation")?;
+        let d = global_descriptors(model, &cache);
+        validate_descriptors(&d, &cache.labels, *queries).map(Some)
+    }
+
+    fn loss(
+        &mut self,
+        model: &RetrievalModel,
+        (ix, lab, seeds): Self::Batch,
+        _epoch: usize,
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<StepLoss> {
+        use rayon::prelude::*;
+        let src = &self.train;
+        let px = ix
+            .par_iter()
+            .zip(&seeds)
+            .map(|(&i, &seed)| {
+                let job = load_job(src.manifest, i, src.masked, Some(seed))?;
+                Ok(load_sample(&job, src.size, &src.norm)?.pixels)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let s = src.size as i64;
+        let x = Tensor::from_slice(&px.concat())
+            .view([ix.len() as i64, 3, s, s])
+            .to_device(model.vs.device());
+        let pooled =
+            model
+                .features(&x, false)
+                .mean_dim([2i64, 3].as_slice(), false, tch::Kind::Float);
+        let d = l2_normalize(&model.remap.forward(&pooled));
+        let loss = contrastive_loss(
+            &d,
+            &Tensor::from_slice(&lab).to_device(d.device()),
+            CONTRASTIVE_TEMPERATURE,
+        );
+        let v = loss.double_value(&[]);
+        Ok(StepLoss {
+            loss,
+            terms: vec![("contrastive", v)],
+        })
+    }
+}
+
 /// The selection score of a validation ranking: R@1, then mAP (both in
 /// percent; mAP only breaks R@1 ties in practice).
 pub fn selection_score(m: &Metrics) -> f64 {
@@ -76,37 +241,15 @@ impl Task for GlobalTask {
     type Batch = (Vec<usize>, Vec<i64>);
 
     fn batches(&mut self, _epoch: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Self::Batch>> {
-        let mut order: Vec<usize> = (0..self.instances.len()).collect();
-        order.shuffle(rng);
-        Ok(order
-            .chunks(self.p)
-            .filter(|c| c.len() >= 2)
-            .map(|chunk| {
-                let mut ix = Vec::new();
-                let mut lab = Vec::new();
-                for &k in chunk {
-                    ix.extend(self.instances[k].choose_multiple(rng, 2).copied());
-                    lab.extend([k as i64, k as i64]);
-                }
-                (ix, lab)
-            })
-            .collect())
+        Ok(instance_batches(&self.instances, self.p, rng))
     }
 
     fn validate(&mut self, model: &RetrievalModel) -> Result<Option<Validation>> {
         let Some((pooled, labels, queries)) = &self.val else {
             return Ok(None);
         };
-        let d = l2_normalize(&model.remap.forward(pooled));
-        let dim = d.size()[1] as usize;
-        let dv = Vec::<f32>::try_from(d.to_device(tch::Device::Cpu).flatten(0, -1))?;
-        let ranks = epirank_retrieval::descriptor_ranks(&dv, dim, labels, None)?;
-        let m = Metrics::from_ranks(&ranks[..*queries], &[1, 10])?;
-        Ok(Some(Validation {
-            terms: vec![("R@1", 100.0 * m.r_at_k[0].1), ("mAP", 100.0 * m.map)],
-            score: selection_score(&m),
-            alt: vec![],
-        }))
+        let d = tch::no_grad(|| l2_normalize(&model.remap.forward(pooled)));
+        validate_descriptors(&d, labels, *queries).map(Some)
     }
 
     fn loss(

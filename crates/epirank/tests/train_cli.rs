@@ -489,3 +489,137 @@ fn a_448_px_global_head_gives_a_14_by_14_rrt_with_the_epipolar_loss() {
     ]);
     assert!(err.contains("multiple of 32"), "{err}");
 }
+
+/// Lever d: `train global --finetune-backbone --init G` trains the backbone
+/// with the head from the trained head G; an RRT on that global model
+/// caches its frozen maps through the finetuned backbone (named by its
+/// fingerprint) and records which backbone in its config.
+#[test]
+fn a_finetuned_backbone_gives_the_rrt_its_own_frozen_caches() {
+    let _g = SERIAL.lock();
+    let dir = tempfile::tempdir().unwrap();
+    let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
+    let cache = dir.path().join("cache");
+    let (d, c) = (s(&data), s(&cache));
+    let (g, ft, r) = (
+        dir.path().join("g"),
+        dir.path().join("ft"),
+        dir.path().join("r"),
+    );
+    ok(&[
+        "train",
+        "global",
+        "--data",
+        d,
+        "--out",
+        s(&g),
+        "--cache-dir",
+        c,
+        "--epochs",
+        "2",
+    ]);
+    let plain_caches = std::fs::read_dir(&cache).unwrap().count();
+    // Without --init the backbone stage is refused, naming what it needs.
+    let err = fails(&[
+        "train",
+        "global",
+        "--data",
+        d,
+        "--out",
+        s(&ft),
+        "--cache-dir",
+        c,
+        "--finetune-backbone",
+    ]);
+    assert!(err.contains("--init"), "{err}");
+    let err = fails(&[
+        "train",
+        "global",
+        "--data",
+        d,
+        "--out",
+        s(&ft),
+        "--cache-dir",
+        c,
+        "--init",
+        s(&g),
+    ]);
+    assert!(err.contains("--finetune-backbone"), "{err}");
+    let ft_args = [
+        "train",
+        "global",
+        "--data",
+        d,
+        "--out",
+        s(&ft),
+        "--cache-dir",
+        c,
+        "--finetune-backbone",
+        "--init",
+        s(&g),
+        "--epochs",
+        "2",
+    ];
+    let out = ok(&ft_args);
+    assert!(out.contains("global-backbone"), "{out}");
+    let m = json(&ft.join("metrics.json"));
+    assert_eq!(m["method"], "global-backbone");
+    let fp = m["backbone"].as_str().unwrap().to_string();
+    let log = run_log(&ft);
+    assert_eq!(log.len(), 2);
+    assert!(
+        log[1]["contrastive"].as_f64().unwrap() > 0.0 && log[1]["val_R@1"].is_number(),
+        "{log:?}"
+    );
+    let cfg = json(&ft.join("config.json"));
+    assert_eq!(cfg["config"]["finetune_backbone"], true, "{cfg}");
+    // The head-only run's config has no such key (old run folders resume).
+    assert!(json(&g.join("config.json"))["config"]
+        .get("finetune_backbone")
+        .is_none());
+    // Re-running reports the finished run.
+    assert!(ok(&ft_args).contains("global-backbone"));
+
+    ok(&[
+        "train",
+        "rerank",
+        "--data",
+        d,
+        "--out",
+        s(&r),
+        "--cache-dir",
+        c,
+        "--global",
+        s(&ft),
+        "--epochs",
+        "1",
+        "--k",
+        "5",
+        "--precision",
+        "fp32",
+    ]);
+    let through: Vec<String> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(&format!("-bb{fp}.safetensors")))
+        .collect();
+    assert_eq!(
+        through.len(),
+        2,
+        "train and test caches through the finetuned backbone"
+    );
+    let meta = json(&cache.join(format!("{}.json", through[0])));
+    assert_eq!(meta["model_hash"], format!("backbone-{fp}"), "{meta}");
+    assert_eq!(
+        json(&r.join("config.json"))["data"]["backbone"],
+        fp.as_str()
+    );
+    let rm = json(&r.join("metrics.json"));
+    assert_eq!(rm["method"], "rrt-frozen");
+    // The RRT's global ranking is the finetuned model's.
+    assert_eq!(rm["global"]["R@1"], m["R@1"], "{rm} vs {m}");
+    // The ImageNet caches are untouched; the RRT on the head-only model
+    // would still use them.
+    let after = std::fs::read_dir(&cache).unwrap().count();
+    assert!(after > plain_caches);
+}

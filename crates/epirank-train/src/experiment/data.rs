@@ -44,15 +44,37 @@ pub struct SettingData {
     pub extract_s: f64,
     /// Where the caches live (augmentation caches go beside them).
     pub cache_dir: PathBuf,
+    /// The fingerprint of the backbone the caches come through when it is
+    /// not the ImageNet Lite0 ([`SettingData::load_through`]).
+    pub backbone: Option<String>,
 }
 
-/// The cache of a split: named by the manifest's hash, the setting and
-/// (other than the default 224 px) the input size.
-fn cache_path(cache_dir: &Path, split: &str, m: &Manifest, masked: bool, size: u32) -> PathBuf {
+/// A trained checkpoint whose backbone (finetuned, e.g. by `train global
+/// --finetune-backbone`) makes a setting's frozen maps in place of the
+/// ImageNet Lite0's.
+#[derive(Debug, Clone)]
+pub struct FrozenBackbone {
+    pub checkpoint: PathBuf,
+    /// [`crate::augment::backbone_fingerprint`] of its backbone.
+    pub fingerprint: String,
+}
+
+/// The cache of a split: named by the manifest's hash, the setting,
+/// (other than the default 224 px) the input size, and (other than the
+/// ImageNet Lite0) the backbone's fingerprint.
+fn cache_path(
+    cache_dir: &Path,
+    split: &str,
+    m: &Manifest,
+    masked: bool,
+    size: u32,
+    backbone: Option<&FrozenBackbone>,
+) -> PathBuf {
     cache_dir.join(format!(
-        "{split}-{}{}{}.safetensors",
+        "{split}-{}{}{}{}.safetensors",
         &m.hash[..12],
         if masked { "-masked" } else { "" },
+        backbone.map_or(String::new(), |b| format!("-bb{}", b.fingerprint)),
         if size == DEFAULT_IMAGE_SIZE {
             String::new()
         } else {
@@ -74,6 +96,20 @@ impl SettingData {
         image_size: u32,
         device: Device,
     ) -> Result<Self> {
+        Self::load_through(data, cache_dir, masked, val_split, image_size, device, None)
+    }
+
+    /// [`SettingData::load`] with the frozen maps through `backbone`'s
+    /// backbone when given (lever d: an RRT on a finetuned global model).
+    pub fn load_through(
+        data: &Path,
+        cache_dir: &Path,
+        masked: bool,
+        val_split: ValSplit,
+        image_size: u32,
+        device: Device,
+        backbone: Option<&FrozenBackbone>,
+    ) -> Result<Self> {
         let (trp, tep) = (data.join("train.jsonl"), data.join("test.jsonl"));
         for p in [&trp, &tep] {
             if !p.is_file() {
@@ -91,11 +127,14 @@ impl SettingData {
             (&train_manifest, &trp, "train"),
             (&test_manifest, &tep, "test"),
         ] {
-            let out = cache_path(cache_dir, split, m, masked, image_size);
+            let out = cache_path(cache_dir, split, m, masked, image_size, backbone);
             extract(&ExtractConfig {
                 masked,
                 local: true,
                 size: image_size,
+                model: backbone.map_or("pretrained".into(), |b| {
+                    format!("backbone:{}", b.checkpoint.display())
+                }),
                 ..ExtractConfig::new(path.clone(), out.clone(), device)
             })?;
             stores.push(out);
@@ -129,6 +168,7 @@ impl SettingData {
             test_store: stores[1].clone(),
             extract_s,
             cache_dir: cache_dir.to_path_buf(),
+            backbone: backbone.map(|b| b.fingerprint.clone()),
         })
     }
 
@@ -153,6 +193,9 @@ impl SettingData {
         // made before the option existed still resume.
         if self.image_size != DEFAULT_IMAGE_SIZE {
             v["image_size"] = json!(self.image_size);
+        }
+        if let Some(fp) = &self.backbone {
+            v["backbone"] = json!(fp);
         }
         v
     }

@@ -43,10 +43,12 @@ mod rows;
 mod stage;
 mod table;
 
-pub use data::SettingData;
+pub use data::{FrozenBackbone, SettingData};
 pub use demo::{default_shipped, demo, DemoConfig};
 pub use preset::{Preset, PresetName};
-pub use rows::{global_model, rrt_model, run_row, Globals, Method, RANKS_FORMAT};
+pub use rows::{
+    global_backbone_model, global_model, rrt_model, run_row, Globals, Method, RANKS_FORMAT,
+};
 pub use stage::{
     method_name, model_of, rerank_config, train_global, train_rerank, StageOutcome, StageRun,
 };

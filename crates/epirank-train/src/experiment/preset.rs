@@ -15,6 +15,10 @@ use epirank_model::precision::Precision;
 pub struct Preset {
     pub name: String,
     pub global: GlobalConfig,
+    /// The backbone finetuned with the global head's loss on augmented
+    /// images, from the trained head (`train global --finetune-backbone`,
+    /// issue #10's lever d).
+    pub global_backbone: GlobalConfig,
     /// The frozen-backbone RRT (no epipolar term; the rows set it).
     pub rrt: RerankConfig,
     /// The finetune stage from the frozen RRT.
@@ -127,6 +131,22 @@ impl PresetName {
                             smooth_decay: true,
                             clip_norm: None,
                         },
+                        finetune_backbone: false,
+                    },
+                    global_backbone: GlobalConfig {
+                        epochs: 50,
+                        instances_per_batch: 400,
+                        optim: OptimSpec {
+                            rule: Rule::ADAM,
+                            lr: 1e-4,
+                            weight_decay: 0.0,
+                            warmup_steps: 0,
+                            decay_every: 20,
+                            gamma: 0.1,
+                            smooth_decay: true,
+                            clip_norm: None,
+                        },
+                        finetune_backbone: true,
                     },
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
@@ -151,6 +171,13 @@ impl PresetName {
                         epochs: 100,
                         instances_per_batch: 400,
                         optim: sgd(1e-3, 4e-4, 0),
+                        finetune_backbone: false,
+                    },
+                    global_backbone: GlobalConfig {
+                        epochs: 100,
+                        instances_per_batch: 400,
+                        optim: sgd(1e-3, 4e-4, 0),
+                        finetune_backbone: true,
                     },
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
@@ -194,6 +221,20 @@ impl PresetName {
                             clip_norm: None,
                             ..adam(1e-3, 0, GLOBAL_EPOCHS)
                         },
+                        finetune_backbone: false,
+                    },
+                    // The paper's global training rate (Adam 1e-4, decaying
+                    // by 10 every 20 epochs) on the backbone, for a CPU
+                    // budget of 10 epochs (≈ 2 min each at 500 instances),
+                    // with the head's batch.
+                    global_backbone: GlobalConfig {
+                        epochs: 10,
+                        instances_per_batch: 32,
+                        optim: OptimSpec {
+                            clip_norm: None,
+                            ..adam(1e-4, 0, 20)
+                        },
+                        finetune_backbone: true,
                     },
                     finetune: RerankConfig {
                         stage: Stage::Finetune,

@@ -15,8 +15,8 @@ use super::{Preset, SettingData, KS};
 use crate::augment::{aug_cache, aug_cache_dir, AUG_SEED};
 use crate::cache::{finetuned_test_cache, normalization};
 use crate::evaluate::{attention_agreement, rescore, Epe, Score};
-use crate::extract::lite0_weights;
-use crate::global::{global_descriptors, GlobalConfig, GlobalTask};
+use crate::extract::{lite0_weights, sha256_file};
+use crate::global::{global_descriptors, GlobalConfig, GlobalImageTask, GlobalTask, ImageSplit};
 use crate::output::{emit, write_json};
 use crate::rerank::{
     check_config, trainable, EpiLoss, ImageSource, PseudoSource, RerankConfig, RerankTask,
@@ -241,6 +241,70 @@ pub fn global_model(
         &mut task,
         &spec,
         &format!("global-trained {} seed {seed}", sd.setting),
+    )?;
+    Ok((m, run))
+}
+
+/// Finetunes (or resumes, or loads) the backbone with the global head from
+/// the trained global model `init` on augmented images (lever d); the model
+/// is its best validated epoch.
+#[allow(clippy::too_many_arguments)]
+pub fn global_backbone_model(
+    sd: &SettingData,
+    preset: &Preset,
+    cfg: &GlobalConfig,
+    init: &Path,
+    seed: u64,
+    dir: &Path,
+    stop_after: Option<usize>,
+) -> Result<(RetrievalModel, RunDir)> {
+    if !cfg.finetune_backbone {
+        bail!("global_backbone_model needs a configuration with finetune_backbone");
+    }
+    let run = RunDir::open(
+        dir,
+        &json!({
+            "stage": "global",
+            "preset": preset.name,
+            "config": cfg,
+            "init": init,
+            "init_sha256": sha256_file(init)?,
+            "seed": seed,
+            "data": sd.describe(),
+        }),
+    )?;
+    tch::manual_seed(seed as i64);
+    let mut m = RetrievalModel::load(init, sd.device())
+        .with_context(|| format!("loading the initial model {}", init.display()))?;
+    if m.config.image_size != sd.image_size {
+        bail!(
+            "{}: a {} px model; this run's caches are {} px",
+            init.display(),
+            m.config.image_size,
+            sd.image_size
+        );
+    }
+    let split = |manifest| ImageSplit {
+        manifest,
+        masked: sd.masked,
+        norm: normalization(m.config.backbone),
+        size: m.config.image_size,
+    };
+    let mut task = GlobalImageTask::new(split(&sd.train_manifest), cfg.instances_per_batch)?
+        .with_validation(split(&sd.val_manifest), sd.val_queries);
+    let spec = FitSpec {
+        epochs: cfg.epochs,
+        seed,
+        optim: cfg.optim.clone(),
+        trainable: vec!["backbone.".into(), "remap.".into()],
+        stop_after,
+    };
+    fit(
+        &run,
+        &mut m,
+        &mut task,
+        &spec,
+        &format!("global-backbone {} seed {seed}", sd.setting),
     )?;
     Ok((m, run))
 }

@@ -10,8 +10,12 @@ use epirank_model::model::RetrievalModel;
 use serde_json::{json, Value};
 use tch::Device;
 
-use super::{global_model, rrt_model, Globals, PresetName, SettingData, KS};
-use crate::cache::finetuned_test_cache;
+use super::{
+    global_backbone_model, global_model, rrt_model, FrozenBackbone, Globals, PresetName,
+    SettingData, KS,
+};
+use crate::augment::{backbone_fingerprint, lite0_fingerprint};
+use crate::cache::{backbone_cache, finetuned_test_cache};
 use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::global::{global_descriptors, GlobalConfig};
 use crate::output::write_json;
@@ -92,7 +96,24 @@ pub fn method_name(cfg: &RerankConfig) -> &'static str {
 
 /// Trains the global head with `cfg` at `image_size` px (224: 7×7 tokens,
 /// 448: 14×14; an RRT trained on it follows its size) and evaluates it.
-pub fn train_global(r: &StageRun, cfg: &GlobalConfig, image_size: u32) -> Result<StageOutcome> {
+/// With `cfg.finetune_backbone` it finetunes the backbone with the head
+/// from the trained global model `init` instead (at `init`'s size), and
+/// evaluates through the finetuned backbone.
+pub fn train_global(
+    r: &StageRun,
+    cfg: &GlobalConfig,
+    image_size: u32,
+    init: Option<&Path>,
+) -> Result<StageOutcome> {
+    if cfg.finetune_backbone {
+        let Some(init) = init else {
+            bail!("finetuning the backbone starts from a trained global head: give --init <a `train global` run folder>");
+        };
+        return train_global_backbone(r, cfg, &model_of(init));
+    }
+    if init.is_some() {
+        bail!("--init is for --finetune-backbone (the head alone trains from scratch on the cached maps)");
+    }
     let t0 = Instant::now();
     let preset = r.preset.preset();
     let sd = SettingData::load(
@@ -118,6 +139,35 @@ pub fn train_global(r: &StageRun, cfg: &GlobalConfig, image_size: u32) -> Result
     finish(&r.out, v)
 }
 
+fn train_global_backbone(r: &StageRun, cfg: &GlobalConfig, init: &Path) -> Result<StageOutcome> {
+    let t0 = Instant::now();
+    let preset = r.preset.preset();
+    if !init.is_file() {
+        bail!(
+            "{}: no such model; --init takes a `train global` run folder or its model.safetensors",
+            init.display()
+        );
+    }
+    let size = RetrievalModel::read_config(init)?.image_size;
+    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, size, r.device)?;
+    let (m, run) =
+        global_backbone_model(&sd, &preset, cfg, init, r.seed, &r.out, r.stop_after_epochs)?;
+    if !run.finished() {
+        return Ok(StageOutcome::Stopped);
+    }
+    let test = backbone_cache(&m, &sd.test_manifest, sd.masked, "test features")?;
+    let g = global_descriptors(&m, &test);
+    let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
+    let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &test.labels, &KS)?;
+    let mut v = met.to_json();
+    v["method"] = json!("global-backbone");
+    v["setting"] = json!(sd.setting);
+    v["seed"] = json!(r.seed);
+    v["backbone"] = json!(backbone_fingerprint(&m)?);
+    v["wall_s"] = json!(t0.elapsed().as_secs_f64());
+    finish(&r.out, v)
+}
+
 /// Trains an RRT stage with `cfg` from `init` (default: the global model)
 /// and evaluates it reranking each test query's top `k` of the global
 /// model (a `train global` run folder or its checkpoint).
@@ -133,7 +183,22 @@ pub fn train_rerank(
     let gpath = model_of(global);
     let gm = RetrievalModel::load(&gpath, r.device)?;
     let size = gm.config.image_size;
-    let sd = SettingData::load(&r.data, &r.cache_dir, r.masked, preset.val, size, r.device)?;
+    // A global model whose backbone was finetuned (lever d) gives the RRT
+    // its frozen maps through that backbone.
+    let fingerprint = backbone_fingerprint(&gm)?;
+    let through = (fingerprint != lite0_fingerprint()?).then(|| FrozenBackbone {
+        checkpoint: gpath.clone(),
+        fingerprint,
+    });
+    let sd = SettingData::load_through(
+        &r.data,
+        &r.cache_dir,
+        r.masked,
+        preset.val,
+        size,
+        r.device,
+        through.as_ref(),
+    )?;
     let globals = Globals::of(&gm, &sd);
     let init = init.map(model_of).unwrap_or(gpath);
     let (m, run) = rrt_model(

@@ -18,7 +18,8 @@ pub struct ExtractArgs {
     pub manifest: PathBuf,
     /// `pretrained` (ImageNet EfficientNet-Lite0), `resnet50:WEIGHTS` (a
     /// torchvision ResNet-50 state_dict converted with
-    /// scripts/convert_state_dict.py), or a checkpoint path.
+    /// scripts/convert_state_dict.py), `backbone:CKPT` (the raw maps of a trained checkpoint's
+    /// backbone, e.g. one from `train global --finetune-backbone`), or a checkpoint path.
     #[arg(long, default_value = "pretrained")]
     pub model: String,
     /// Output store (safetensors; its sidecar is <out>.json).

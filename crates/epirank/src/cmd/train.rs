@@ -25,7 +25,8 @@ pub struct TrainArgs {
 
 #[derive(Subcommand)]
 enum TrainCommand {
-    /// The global head: batch-wise contrastive loss on cached frozen features.
+    /// The global head: batch-wise contrastive loss on cached frozen features (with
+    /// --finetune-backbone, the backbone too, on augmented images, from a trained head).
     Global(GlobalArgs),
     /// The RRT (frozen backbone from the cache, or finetuned on images), optionally with L_EPI / L_MaxEPI or the EPE.
     Rerank(RerankArgs),
@@ -85,6 +86,15 @@ struct GlobalArgs {
     /// trained on this head (`train rerank --global`) follows it.
     #[arg(long, default_value_t = DEFAULT_IMAGE_SIZE, value_parser = parse_image_size)]
     image_size: u32,
+    /// Finetune the backbone with the head (the preset's `global_backbone` recipe), on images
+    /// under the training augmentation, from the trained global model --init; an RRT trained
+    /// on the result (`train rerank --global`) caches its frozen maps through this backbone.
+    #[arg(long, requires = "init")]
+    finetune_backbone: bool,
+    /// The trained global model (a `train global` run folder or its model.safetensors) that
+    /// --finetune-backbone starts from.
+    #[arg(long)]
+    init: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -165,8 +175,18 @@ fn set<T>(field: &mut T, value: Option<T>) {
 
 pub fn run(args: TrainArgs) -> Result<()> {
     let (out, outcome) = match args.command {
-        TrainCommand::Global(GlobalArgs { c, image_size }) => {
-            let mut cfg = c.preset.preset().global;
+        TrainCommand::Global(GlobalArgs {
+            c,
+            image_size,
+            finetune_backbone,
+            init,
+        }) => {
+            let p = c.preset.preset();
+            let mut cfg = if finetune_backbone {
+                p.global_backbone
+            } else {
+                p.global
+            };
             if let Some(e) = c.epochs {
                 cfg.optim = cfg.optim.stretched(cfg.epochs, e);
             }
@@ -174,7 +194,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             set(&mut cfg.optim.lr, c.lr);
             (
                 c.out.clone(),
-                train_global(&c.stage_run()?, &cfg, image_size)?,
+                train_global(&c.stage_run()?, &cfg, image_size, init.as_deref())?,
             )
         }
         TrainCommand::Rerank(a) => {
