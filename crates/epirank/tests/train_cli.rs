@@ -623,3 +623,55 @@ fn a_finetuned_backbone_gives_the_rrt_its_own_frozen_caches() {
     let after = std::fs::read_dir(&cache).unwrap().count();
     assert!(after > plain_caches);
 }
+
+/// `experiment table1 --train-backbone true`: the `global-trained` row
+/// finetunes the backbone after the head, and the RRT rows train and
+/// rerank on that backbone's frozen maps (and start from it).
+#[test]
+fn table1_with_a_trained_backbone_runs_the_rrt_on_it() {
+    let _g = SERIAL.lock();
+    let dir = tempfile::tempdir().unwrap();
+    let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
+    let cache = dir.path().join("cache");
+    let out = dir.path().join("t1");
+    ok(&[
+        "experiment",
+        "table1",
+        "--data",
+        s(&data),
+        "--out",
+        s(&out),
+        "--cache-dir",
+        s(&cache),
+        "--seeds",
+        "1",
+        "--settings",
+        "full",
+        "--methods",
+        "global-trained,rrt-frozen",
+        "--rrt-epochs",
+        "1",
+        "--train-backbone",
+        "true",
+        "--precision",
+        "fp32",
+    ]);
+    let group = out.join("full/seed-0");
+    let g = json(&group.join("global-trained/metrics.json"));
+    let fp = g["backbone"]
+        .as_str()
+        .expect("the row names its backbone")
+        .to_string();
+    assert!(group
+        .join("global-trained/backbone-run/model.safetensors")
+        .is_file());
+    let rcfg = json(&group.join("rrt-frozen/run/config.json"));
+    assert_eq!(rcfg["data"]["backbone"], fp.as_str(), "{rcfg}");
+    assert!(
+        rcfg["init"].as_str().unwrap().contains("backbone-run"),
+        "the RRT starts from the finetuned model: {rcfg}"
+    );
+    let r = json(&group.join("rrt-frozen/metrics.json"));
+    assert_eq!(r["global"]["R@1"], g["R@1"], "{r} vs {g}");
+    assert_eq!(json(&out.join("preset.json"))["train_backbone"], true);
+}

@@ -20,6 +20,8 @@ use epirank_model::model::DEFAULT_IMAGE_SIZE;
 /// validation instances carved from it ([`crate::split`]), validation, and
 /// test.
 pub struct SettingData {
+    /// The dataset folder.
+    pub data: PathBuf,
     pub setting: &'static str,
     pub masked: bool,
     /// Network input size of the caches and models (px).
@@ -154,6 +156,7 @@ impl SettingData {
         let val = full.subset(&gallery);
         let val_queries = val_ix.len();
         Ok(Self {
+            data: data.to_path_buf(),
             setting: if masked { "masked" } else { "full" },
             masked,
             image_size,
@@ -170,6 +173,19 @@ impl SettingData {
             cache_dir: cache_dir.to_path_buf(),
             backbone: backbone.map(|b| b.fingerprint.clone()),
         })
+    }
+
+    /// The same setting with its frozen maps through `backbone`.
+    pub fn through(&self, backbone: &FrozenBackbone) -> Result<SettingData> {
+        Self::load_through(
+            &self.data,
+            &self.cache_dir,
+            self.masked,
+            self.val_split,
+            self.image_size,
+            self.device(),
+            Some(backbone),
+        )
     }
 
     pub(crate) fn device(&self) -> Device {

@@ -19,6 +19,11 @@ pub struct Preset {
     /// images, from the trained head (`train global --finetune-backbone`,
     /// issue #10's lever d).
     pub global_backbone: GlobalConfig,
+    /// Whether Table 1's `global-trained` row finetunes the backbone after
+    /// the head (with `global_backbone`, as the paper's "R50 (trained)"
+    /// trains the whole network) and every RRT row caches its frozen maps
+    /// through that backbone.
+    pub train_backbone: bool,
     /// The frozen-backbone RRT (no epipolar term; the rows set it).
     pub rrt: RerankConfig,
     /// The finetune stage from the frozen RRT.
@@ -97,6 +102,7 @@ impl Preset {
     /// Replaces the frozen RRT's epochs (its schedule stretched to them)
     /// and the RRT's training precision (both stages) where given.
     pub fn override_rrt(&mut self, epochs: Option<usize>, precision: Option<Precision>) {
+        // (`train_backbone` is set by its own option.)
         if let Some(e) = epochs {
             self.rrt.set_epochs(e);
         }
@@ -148,6 +154,7 @@ impl PresetName {
                         },
                         finetune_backbone: true,
                     },
+                    train_backbone: false,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         ..rrt.clone()
@@ -179,6 +186,7 @@ impl PresetName {
                         optim: sgd(1e-3, 4e-4, 0),
                         finetune_backbone: true,
                     },
+                    train_backbone: false,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         ..rrt.clone()
@@ -236,6 +244,7 @@ impl PresetName {
                         },
                         finetune_backbone: true,
                     },
+                    train_backbone: false,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         epochs: 1,

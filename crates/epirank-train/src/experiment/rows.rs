@@ -11,8 +11,8 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use tch::{Device, Tensor};
 
-use super::{Preset, SettingData, KS};
-use crate::augment::{aug_cache, aug_cache_dir, AUG_SEED};
+use super::{FrozenBackbone, Preset, SettingData, KS};
+use crate::augment::{aug_cache, aug_cache_dir, backbone_fingerprint, AUG_SEED};
 use crate::cache::{finetuned_test_cache, normalization};
 use crate::evaluate::{attention_agreement, rescore, Epe, Score};
 use crate::extract::{lite0_weights, sha256_file};
@@ -196,6 +196,61 @@ impl Globals {
             val: global_descriptors(model, &sd.val),
             test: global_descriptors(model, &sd.test),
         }
+    }
+}
+
+/// A row group's global model: the head on the cached maps, then — with
+/// `preset.train_backbone` — the backbone finetuned with it
+/// (`global-trained/backbone-run`); with the setting's data through that
+/// backbone, which its RRT rows train and rerank on.
+pub struct GroupGlobal {
+    pub model: RetrievalModel,
+    /// Its checkpoint (what the RRT rows start from).
+    pub path: std::path::PathBuf,
+    /// Its runs (head, then backbone).
+    pub runs: Vec<RunDir>,
+    /// The setting through the finetuned backbone (`None`: the ImageNet maps).
+    pub through: Option<SettingData>,
+}
+
+impl GroupGlobal {
+    pub fn of(sd: &SettingData, preset: &Preset, seed: u64, group: &Path) -> Result<Self> {
+        let dir = group.join(Method::GlobalTrained.name());
+        let (m, run) = global_model(sd, preset, &preset.global, seed, &dir.join("run"), None)?;
+        let head = run.model_path();
+        if !preset.train_backbone {
+            return Ok(Self {
+                model: m,
+                path: head,
+                runs: vec![run],
+                through: None,
+            });
+        }
+        let (bm, brun) = global_backbone_model(
+            sd,
+            preset,
+            &preset.global_backbone,
+            &head,
+            seed,
+            &dir.join("backbone-run"),
+            None,
+        )?;
+        let path = brun.model_path();
+        let through = sd.through(&FrozenBackbone {
+            checkpoint: path.clone(),
+            fingerprint: backbone_fingerprint(&bm)?,
+        })?;
+        Ok(Self {
+            model: bm,
+            path,
+            runs: vec![run, brun],
+            through: Some(through),
+        })
+    }
+
+    /// The setting data the group's RRT rows use.
+    pub fn data<'a>(&'a self, sd: &'a SettingData) -> &'a SettingData {
+        self.through.as_ref().unwrap_or(sd)
     }
 }
 
@@ -444,17 +499,17 @@ fn epi_runs(
     seed: u64,
     group: &Path,
     globals: &Globals,
+    init: &Path,
 ) -> Result<Vec<(f64, RetrievalModel, RunDir)>> {
     let cfg = row.rrt_config(preset).expect("an RRT row");
     let own = group.join(row.name());
-    let init = RunDir::model_path_of(&group.join(Method::GlobalTrained.name()).join("run"));
     let label = format!("{} {} seed {seed}", row.name(), sd.setting);
     if preset.lambdas.len() <= 1 {
         let (m, r) = rrt_model(
             sd,
             preset,
             &cfg,
-            &init,
+            init,
             globals,
             seed,
             &own.join("run"),
@@ -473,7 +528,7 @@ fn epi_runs(
             };
             let dir = own.join(format!("lambda-{lambda:e}")).join("run");
             let l = format!("{label} λ {lambda:e}");
-            let (m, r) = rrt_model(sd, preset, &c, &init, globals, seed, &dir, &l, None)?;
+            let (m, r) = rrt_model(sd, preset, &c, init, globals, seed, &dir, &l, None)?;
             Ok((lambda, m, r))
         })
         .collect()
@@ -542,13 +597,19 @@ pub fn run_row(
             )
         }
         Method::GlobalTrained => {
-            let (m, run) = global_model(sd, preset, &preset.global, seed, &dir.join("run"), None)?;
-            let g = global_descriptors(&m, &sd.test);
+            let gg = GroupGlobal::of(sd, preset, seed, group)?;
+            let test = &gg.data(sd).test;
+            let g = global_descriptors(&gg.model, test);
             let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
-            let met = ranked_metrics(&dir, sd, descriptor_ranks(&gv, 128, &sd.test.labels, None)?)?;
-            let wall = logged_seconds(&run) + t0.elapsed().as_secs_f64();
+            let met = ranked_metrics(&dir, sd, descriptor_ranks(&gv, 128, &test.labels, None)?)?;
+            let trained: f64 = gg.runs.iter().map(logged_seconds).sum();
+            let wall = trained + t0.elapsed().as_secs_f64();
             let mut r = row_json(method, sd.setting, seed, &met, None, wall);
-            r["selected_epoch"] = json!(run.best()?.map(|b| b.epoch));
+            let last = gg.runs.last().expect("the head's run");
+            r["selected_epoch"] = json!(last.best()?.map(|b| b.epoch));
+            if let Some(t) = &gg.through {
+                r["backbone"] = json!(t.backbone);
+            }
             r
         }
         _ => rrt_row(sd, preset, method, seed, group)?,
@@ -573,14 +634,14 @@ fn rrt_row(
     if fused && sd.val_queries == 0 {
         bail!("{} chooses its epoch and weight on the validation split, and this training split has too few instances to carve one (at least {MIN_INSTANCES_FOR_VAL} are needed)", method.name());
     }
-    let gpath = group.join(Method::GlobalTrained.name()).join("run");
-    let (gm, _) = global_model(sd, preset, &preset.global, seed, &gpath, None)?;
-    let globals = Globals::of(&gm, sd);
+    let gg = GroupGlobal::of(sd, preset, seed, group)?;
+    let sd = gg.data(sd);
+    let globals = Globals::of(&gg.model, sd);
     let frozen = || {
         let fcfg = Method::RrtFrozen.rrt_config(preset).expect("rrt");
         let fdir = group.join(Method::RrtFrozen.name()).join("run");
         let label = format!("rrt-frozen {} seed {seed}", sd.setting);
-        let init = RunDir::model_path_of(&gpath);
+        let init = gg.path.clone();
         rrt_model(
             sd, preset, &fcfg, &init, &globals, seed, &fdir, &label, None,
         )
@@ -611,8 +672,7 @@ fn rrt_row(
             // rrt-epe-oracle's training: only the test-time F differs.
             let odir = group.join(Method::RrtEpeOracle.name()).join("run");
             let l = format!("rrt-epe-oracle {} seed {seed}", sd.setting);
-            let init = RunDir::model_path_of(&gpath);
-            let (m, r) = rrt_model(sd, preset, &cfg, &init, &globals, seed, &odir, &l, None)?;
+            let (m, r) = rrt_model(sd, preset, &cfg, &gg.path, &globals, seed, &odir, &l, None)?;
             (m, r, None)
         }
         Method::RrtFused => {
@@ -632,7 +692,7 @@ fn rrt_row(
         }
         Method::RrtEpi | Method::RrtMaxepi => {
             // λ chosen on validation: one run per value, the best validated kept.
-            let runs = epi_runs(sd, preset, method, seed, group, &globals)?;
+            let runs = epi_runs(sd, preset, method, seed, group, &globals, &gg.path)?;
             let mut scored = Vec::new();
             for (lambda, m, r) in runs {
                 // Without a validation split every value scores alike and
@@ -647,7 +707,7 @@ fn rrt_row(
             // rrt-epi's runs (the same trajectories): each keeps the best
             // fused epoch beside the best pure one; λ is chosen on the fused
             // validation score.
-            let runs = epi_runs(sd, preset, Method::RrtEpi, seed, group, &globals)?;
+            let runs = epi_runs(sd, preset, Method::RrtEpi, seed, group, &globals, &gg.path)?;
             let mut scored = Vec::new();
             for (lambda, _, r) in runs {
                 let p = r.alt_model_path(FUSED);
@@ -667,12 +727,11 @@ fn rrt_row(
             (m, r, Some(lambda))
         }
         _ => {
-            let init = RunDir::model_path_of(&gpath);
             let (m, r) = rrt_model(
                 sd,
                 preset,
                 &cfg,
-                &init,
+                &gg.path,
                 &globals,
                 seed,
                 &own.join("run"),

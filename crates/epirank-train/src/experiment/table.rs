@@ -53,6 +53,8 @@ pub struct Table1Config {
     /// Network input size: 224 px (7×7 tokens, the paper's Table 1) or
     /// 448 px (14×14 tokens with 196×196 guides, its appendix).
     pub image_size: u32,
+    /// Override of the preset's `train_backbone`.
+    pub train_backbone: Option<bool>,
 }
 
 /// Runs `methods` × `settings` × seeds into `out` (per setting, each row
@@ -73,6 +75,9 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     };
     let mut preset = a.preset.preset();
     preset.override_rrt(a.rrt_epochs, a.precision);
+    if let Some(b) = a.train_backbone {
+        preset.train_backbone = b;
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     write_json(&a.out.join("preset.json"), &preset)?;
     let mut rows = Vec::new();

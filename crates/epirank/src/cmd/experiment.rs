@@ -80,6 +80,11 @@ pub struct Table1Args {
     /// 196×196 guides, its appendix); use another --out for each.
     #[arg(long, default_value_t = epirank_model::model::DEFAULT_IMAGE_SIZE, value_parser = crate::cmd::train::parse_image_size)]
     pub image_size: u32,
+    /// Finetune the backbone after the global head in the `global-trained` row (the preset's
+    /// `global_backbone` recipe; the paper's "R50 (trained)" trains the whole network) and run
+    /// every RRT row on that backbone's frozen maps. Default: the preset's `train_backbone`.
+    #[arg(long)]
+    pub train_backbone: Option<bool>,
     #[command(flatten)]
     pub device: DeviceOpts,
 }
@@ -131,6 +136,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 rrt_epochs: a.rrt_epochs,
                 precision: Some(a.precision.unwrap_or_else(|| Precision::fast_for(device))),
                 image_size: a.image_size,
+                train_backbone: a.train_backbone,
             })?;
             emit(&format!(
                 "\n{t}\nresults: {}/table1.md, {}/summary.json\n",
