@@ -276,7 +276,8 @@ fn rel(dir: &Path, p: &Path) -> String {
 }
 
 /// Keys of two JSON objects whose values differ (for the refusal message).
-fn diff_keys(a: &Value, b: &Value) -> Vec<String> {
+/// Top-level keys whose values differ between two JSON objects.
+pub(crate) fn diff_keys(a: &Value, b: &Value) -> Vec<String> {
     match (a.as_object(), b.as_object()) {
         (Some(x), Some(y)) => {
             let mut keys: Vec<String> = x

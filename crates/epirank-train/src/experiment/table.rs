@@ -2,7 +2,7 @@
 //! row by row), `summary.json` and the `table1.md` markdown table (mean ±
 //! std over seeds).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -10,7 +10,7 @@ use epirank_model::precision::Precision;
 use serde_json::{json, Value};
 use tch::Device;
 
-use super::{run_row, Method, PresetName, SettingData};
+use super::{run_row, Method, Preset, PresetName, SettingData};
 use crate::output::{write_atomic, write_json};
 
 /// The two settings of Table 1: full images, or backgrounds masked out.
@@ -79,7 +79,9 @@ pub fn table1(a: &Table1Config) -> Result<String> {
         preset.train_backbone = b;
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    write_json(&a.out.join("preset.json"), &preset)?;
+    let recorded = preset_record(&preset)?;
+    check_preset(&a.out.join("preset.json"), &recorded)?;
+    write_json(&a.out.join("preset.json"), &recorded)?;
     let mut rows = Vec::new();
     let mut settings = Vec::new();
     for st in &a.settings {
@@ -112,6 +114,44 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     let t = table1_markdown(&rows, &settings, a.seeds as usize);
     write_atomic(&a.out.join("table1.md"), t.as_bytes())?;
     Ok(t)
+}
+
+/// What `preset.json` records of a preset: everything, but the backbone
+/// stage only where it is on (so folders made before it existed compare
+/// equal).
+fn preset_record(preset: &Preset) -> Result<Value> {
+    let mut v = serde_json::to_value(preset)?;
+    if !preset.train_backbone {
+        let o = v.as_object_mut().expect("a preset is an object");
+        o.remove("train_backbone");
+        o.remove("global_backbone");
+    }
+    Ok(v)
+}
+
+/// Refuses an output folder whose rows were made with another preset (or
+/// other `--rrt-epochs`, `--precision`, `--train-backbone`): finished rows
+/// are read back, so they would mix into one table.
+fn check_preset(path: &Path, recorded: &Value) -> Result<()> {
+    if !path.is_file() {
+        return Ok(());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let old: Value = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "{}: malformed JSON; delete it if no rows are done",
+            path.display()
+        )
+    })?;
+    if &old != recorded {
+        bail!(
+            "{}: this folder's rows were made with another preset (it differs in: {}); finished rows are read back, so they would mix into one table — use another --out, or the options it was made with",
+            path.display(),
+            crate::run::diff_keys(&old, recorded).join(", ")
+        );
+    }
+    Ok(())
 }
 
 fn mean_std(v: &[f64]) -> (f64, Option<f64>) {
@@ -209,6 +249,32 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> Strin
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_folder_made_with_another_preset_is_refused_naming_the_difference() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("preset.json");
+        let mut p = PresetName::Cpu.preset();
+        let off = preset_record(&p).unwrap();
+        assert!(off.get("train_backbone").is_none() && off.get("global_backbone").is_none());
+        check_preset(&path, &off).unwrap();
+        write_json(&path, &off).unwrap();
+        check_preset(&path, &off).unwrap();
+        p.train_backbone = true;
+        let on = preset_record(&p).unwrap();
+        assert_eq!(on["train_backbone"], true);
+        let err = check_preset(&path, &on).unwrap_err().to_string();
+        assert!(
+            err.contains("train_backbone") && err.contains("--out"),
+            "{err}"
+        );
+        let mut q = PresetName::Cpu.preset();
+        q.override_rrt(Some(7), None);
+        let err = check_preset(&path, &preset_record(&q).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("rrt"), "{err}");
+    }
 
     #[test]
     fn table_has_mean_and_std_per_setting() {
