@@ -217,17 +217,23 @@ impl Task for GlobalImageTask<'_> {
             model
                 .features(&x, false)
                 .mean_dim([2i64, 3].as_slice(), false, tch::Kind::Float);
-        let d = l2_normalize(&model.remap.forward(&pooled));
-        let loss = contrastive_loss(
-            &d,
-            &Tensor::from_slice(&lab).to_device(d.device()),
-            CONTRASTIVE_TEMPERATURE,
-        );
-        let v = loss.double_value(&[]);
-        Ok(StepLoss {
-            loss,
-            terms: vec![("contrastive", v)],
-        })
+        Ok(contrastive_step(model, &pooled, &lab))
+    }
+}
+
+/// The global loss on pooled backbone maps `[B, C]`: the head's remap,
+/// L2 normalisation, contrastive loss over the batch's instance labels.
+fn contrastive_step(model: &RetrievalModel, pooled: &Tensor, labels: &[i64]) -> StepLoss {
+    let d = l2_normalize(&model.remap.forward(pooled));
+    let loss = contrastive_loss(
+        &d,
+        &Tensor::from_slice(labels).to_device(d.device()),
+        CONTRASTIVE_TEMPERATURE,
+    );
+    let v = loss.double_value(&[]);
+    StepLoss {
+        loss,
+        terms: vec![("contrastive", v)],
     }
 }
 
@@ -262,17 +268,7 @@ impl Task for GlobalTask {
         let x = self
             .pooled
             .index_select(0, &index(&ix, self.pooled.device()));
-        let d = l2_normalize(&model.remap.forward(&x));
-        let loss = contrastive_loss(
-            &d,
-            &Tensor::from_slice(&lab).to_device(d.device()),
-            CONTRASTIVE_TEMPERATURE,
-        );
-        let v = loss.double_value(&[]);
-        Ok(StepLoss {
-            loss,
-            terms: vec![("contrastive", v)],
-        })
+        Ok(contrastive_step(model, &x, &lab))
     }
 }
 

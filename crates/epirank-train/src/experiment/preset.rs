@@ -113,6 +113,15 @@ impl Preset {
     }
 }
 
+/// The paper's recipes train the whole network with the global head's own
+/// schedule: the backbone stage is the head's config with the backbone on.
+fn whole_network(global: &GlobalConfig) -> GlobalConfig {
+    GlobalConfig {
+        finetune_backbone: true,
+        ..global.clone()
+    }
+}
+
 impl PresetName {
     pub fn preset(self) -> Preset {
         match self {
@@ -122,38 +131,25 @@ impl PresetName {
                     epi_lr: Some(1e-6),
                     ..rrt_base(40, 32, sgd(5e-5, 4e-4, 40))
                 };
+                let global = GlobalConfig {
+                    epochs: 50,
+                    instances_per_batch: 400,
+                    optim: OptimSpec {
+                        rule: Rule::ADAM,
+                        lr: 1e-4,
+                        weight_decay: 0.0,
+                        warmup_steps: 0,
+                        decay_every: 20,
+                        gamma: 0.1,
+                        smooth_decay: true,
+                        clip_norm: None,
+                    },
+                    finetune_backbone: false,
+                };
                 Preset {
                     name: "paper-co3d".into(),
-                    global: GlobalConfig {
-                        epochs: 50,
-                        instances_per_batch: 400,
-                        optim: OptimSpec {
-                            rule: Rule::ADAM,
-                            lr: 1e-4,
-                            weight_decay: 0.0,
-                            warmup_steps: 0,
-                            decay_every: 20,
-                            gamma: 0.1,
-                            smooth_decay: true,
-                            clip_norm: None,
-                        },
-                        finetune_backbone: false,
-                    },
-                    global_backbone: GlobalConfig {
-                        epochs: 50,
-                        instances_per_batch: 400,
-                        optim: OptimSpec {
-                            rule: Rule::ADAM,
-                            lr: 1e-4,
-                            weight_decay: 0.0,
-                            warmup_steps: 0,
-                            decay_every: 20,
-                            gamma: 0.1,
-                            smooth_decay: true,
-                            clip_norm: None,
-                        },
-                        finetune_backbone: true,
-                    },
+                    global_backbone: whole_network(&global),
+                    global,
                     train_backbone: false,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
@@ -172,20 +168,16 @@ impl PresetName {
                     epi_lr: Some(1e-4),
                     ..rrt_base(100, 32, sgd(1e-3, 4e-4, 0))
                 };
+                let global = GlobalConfig {
+                    epochs: 100,
+                    instances_per_batch: 400,
+                    optim: sgd(1e-3, 4e-4, 0),
+                    finetune_backbone: false,
+                };
                 Preset {
                     name: "paper-sop".into(),
-                    global: GlobalConfig {
-                        epochs: 100,
-                        instances_per_batch: 400,
-                        optim: sgd(1e-3, 4e-4, 0),
-                        finetune_backbone: false,
-                    },
-                    global_backbone: GlobalConfig {
-                        epochs: 100,
-                        instances_per_batch: 400,
-                        optim: sgd(1e-3, 4e-4, 0),
-                        finetune_backbone: true,
-                    },
+                    global_backbone: whole_network(&global),
+                    global,
                     train_backbone: false,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,

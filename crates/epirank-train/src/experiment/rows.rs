@@ -264,39 +264,77 @@ pub fn global_model(
     dir: &Path,
     stop_after: Option<usize>,
 ) -> Result<(RetrievalModel, RunDir)> {
-    let run = RunDir::open(
+    let record = global_record(sd, preset, cfg, seed, json!({}));
+    let label = format!("global-trained {} seed {seed}", sd.setting);
+    fit_global(
         dir,
-        &json!({
-            "stage": "global",
-            "preset": preset.name,
-            "config": cfg,
-            "seed": seed,
-            "data": sd.describe(),
-        }),
-    )?;
+        &record,
+        cfg,
+        seed,
+        stop_after,
+        &["remap."],
+        &label,
+        || {
+            let config = ModelConfig {
+                image_size: sd.image_size,
+                ..ModelConfig::default()
+            };
+            let mut m = RetrievalModel::new(config, sd.device());
+            m.load_backbone(&lite0_weights()?)?;
+            let task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?
+                .with_validation(&sd.val, sd.val_queries);
+            Ok((m, task))
+        },
+    )
+}
+
+/// What a global run's `config.json` records: the stage, preset, config,
+/// seed and data, plus `extra`'s fields.
+fn global_record(
+    sd: &SettingData,
+    preset: &Preset,
+    cfg: &GlobalConfig,
+    seed: u64,
+    extra: Value,
+) -> Value {
+    let mut v = json!({
+        "stage": "global",
+        "preset": preset.name,
+        "config": cfg,
+        "seed": seed,
+        "data": sd.describe(),
+    });
+    if let (Some(o), Value::Object(e)) = (v.as_object_mut(), extra) {
+        o.extend(e);
+    }
+    v
+}
+
+/// Opens the run folder (refusing one made with another `record`), seeds
+/// torch, builds the model and task with `make` and fits `trainable` with
+/// `cfg`'s schedule (or resumes, or loads a finished run's model).
+#[allow(clippy::too_many_arguments)]
+fn fit_global<T: crate::run::Task>(
+    dir: &Path,
+    record: &Value,
+    cfg: &GlobalConfig,
+    seed: u64,
+    stop_after: Option<usize>,
+    trainable: &[&str],
+    label: &str,
+    make: impl FnOnce() -> Result<(RetrievalModel, T)>,
+) -> Result<(RetrievalModel, RunDir)> {
+    let run = RunDir::open(dir, record)?;
     tch::manual_seed(seed as i64);
-    let config = ModelConfig {
-        image_size: sd.image_size,
-        ..ModelConfig::default()
-    };
-    let mut m = RetrievalModel::new(config, sd.device());
-    m.load_backbone(&lite0_weights()?)?;
-    let mut task = GlobalTask::new(&sd.train, cfg.instances_per_batch)?
-        .with_validation(&sd.val, sd.val_queries);
+    let (mut m, mut task) = make()?;
     let spec = FitSpec {
         epochs: cfg.epochs,
         seed,
         optim: cfg.optim.clone(),
-        trainable: vec!["remap.".into()],
+        trainable: trainable.iter().map(|t| t.to_string()).collect(),
         stop_after,
     };
-    fit(
-        &run,
-        &mut m,
-        &mut task,
-        &spec,
-        &format!("global-trained {} seed {seed}", sd.setting),
-    )?;
+    fit(&run, &mut m, &mut task, &spec, label)?;
     Ok((m, run))
 }
 
@@ -316,52 +354,45 @@ pub fn global_backbone_model(
     if !cfg.finetune_backbone {
         bail!("global_backbone_model needs a configuration with finetune_backbone");
     }
-    let run = RunDir::open(
-        dir,
-        &json!({
-            "stage": "global",
-            "preset": preset.name,
-            "config": cfg,
-            "init": init,
-            "init_sha256": sha256_file(init)?,
-            "seed": seed,
-            "data": sd.describe(),
-        }),
-    )?;
-    tch::manual_seed(seed as i64);
-    let mut m = RetrievalModel::load(init, sd.device())
-        .with_context(|| format!("loading the initial model {}", init.display()))?;
-    if m.config.image_size != sd.image_size {
-        bail!(
-            "{}: a {} px model; this run's caches are {} px",
-            init.display(),
-            m.config.image_size,
-            sd.image_size
-        );
-    }
-    let split = |manifest| ImageSplit {
-        manifest,
-        masked: sd.masked,
-        norm: normalization(m.config.backbone),
-        size: m.config.image_size,
-    };
-    let mut task = GlobalImageTask::new(split(&sd.train_manifest), cfg.instances_per_batch)?
-        .with_validation(split(&sd.val_manifest), sd.val_queries);
-    let spec = FitSpec {
-        epochs: cfg.epochs,
+    let record = global_record(
+        sd,
+        preset,
+        cfg,
         seed,
-        optim: cfg.optim.clone(),
-        trainable: vec!["backbone.".into(), "remap.".into()],
+        json!({ "init": init, "init_sha256": sha256_file(init)? }),
+    );
+    let label = format!("global-backbone {} seed {seed}", sd.setting);
+    let trainable = ["backbone.", "remap."];
+    fit_global(
+        dir,
+        &record,
+        cfg,
+        seed,
         stop_after,
-    };
-    fit(
-        &run,
-        &mut m,
-        &mut task,
-        &spec,
-        &format!("global-backbone {} seed {seed}", sd.setting),
-    )?;
-    Ok((m, run))
+        &trainable,
+        &label,
+        || {
+            let m = RetrievalModel::load(init, sd.device())
+                .with_context(|| format!("loading the initial model {}", init.display()))?;
+            if m.config.image_size != sd.image_size {
+                bail!(
+                    "{}: a {} px model; this run's caches are {} px",
+                    init.display(),
+                    m.config.image_size,
+                    sd.image_size
+                );
+            }
+            let split = |manifest| ImageSplit {
+                manifest,
+                masked: sd.masked,
+                norm: normalization(m.config.backbone),
+                size: m.config.image_size,
+            };
+            let task = GlobalImageTask::new(split(&sd.train_manifest), cfg.instances_per_batch)?
+                .with_validation(split(&sd.val_manifest), sd.val_queries);
+            Ok((m, task))
+        },
+    )
 }
 
 /// Trains (or resumes, or loads) an RRT stage from `init`; the model is its

@@ -15,7 +15,7 @@ use super::{
     SettingData, KS,
 };
 use crate::augment::{backbone_fingerprint, lite0_fingerprint};
-use crate::cache::{backbone_cache, finetuned_test_cache};
+use crate::cache::{backbone_cache, finetuned_test_cache, FeatureCache};
 use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::global::{global_descriptors, GlobalConfig};
 use crate::output::write_json;
@@ -128,13 +128,7 @@ pub fn train_global(
     if !run.finished() {
         return Ok(StageOutcome::Stopped);
     }
-    let g = global_descriptors(&m, &sd.test);
-    let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
-    let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &sd.test.labels, &KS)?;
-    let mut v = met.to_json();
-    v["method"] = json!("global-trained");
-    v["setting"] = json!(sd.setting);
-    v["seed"] = json!(r.seed);
+    let mut v = global_test_row(&m, &sd.test, "global-trained", &sd, r.seed)?;
     v["wall_s"] = json!(t0.elapsed().as_secs_f64());
     finish(&r.out, v)
 }
@@ -156,16 +150,29 @@ fn train_global_backbone(r: &StageRun, cfg: &GlobalConfig, init: &Path) -> Resul
         return Ok(StageOutcome::Stopped);
     }
     let test = backbone_cache(&m, &sd.test_manifest, sd.masked, "test features")?;
-    let g = global_descriptors(&m, &test);
-    let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
-    let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &test.labels, &KS)?;
-    let mut v = met.to_json();
-    v["method"] = json!("global-backbone");
-    v["setting"] = json!(sd.setting);
-    v["seed"] = json!(r.seed);
+    let mut v = global_test_row(&m, &test, "global-backbone", &sd, r.seed)?;
     v["backbone"] = json!(backbone_fingerprint(&m)?);
     v["wall_s"] = json!(t0.elapsed().as_secs_f64());
     finish(&r.out, v)
+}
+
+/// The test metrics of a trained global model's ranking of `test`'s cached
+/// maps, labelled with the row's method, setting and seed.
+fn global_test_row(
+    m: &RetrievalModel,
+    test: &FeatureCache,
+    method: &str,
+    sd: &SettingData,
+    seed: u64,
+) -> Result<Value> {
+    let g = global_descriptors(m, test);
+    let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
+    let met = epirank_retrieval::evaluate_descriptors(&gv, 128, &test.labels, &KS)?;
+    let mut v = met.to_json();
+    v["method"] = json!(method);
+    v["setting"] = json!(sd.setting);
+    v["seed"] = json!(seed);
+    Ok(v)
 }
 
 /// Trains an RRT stage with `cfg` from `init` (default: the global model)
