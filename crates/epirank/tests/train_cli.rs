@@ -674,4 +674,14 @@ fn table1_with_a_trained_backbone_runs_the_rrt_on_it() {
     let r = json(&group.join("rrt-frozen/metrics.json"));
     assert_eq!(r["global"]["R@1"], g["R@1"], "{r} vs {g}");
     assert_eq!(json(&out.join("preset.json"))["train_backbone"], true);
+    // A row's time is within the invocation that made it (the row once
+    // counted its backbone's training twice).
+    let invocation = json(&out.join("summary.json"))["invocation_s"]
+        .as_f64()
+        .unwrap();
+    let wall = g["wall_s"].as_f64().unwrap();
+    assert!(
+        wall <= invocation,
+        "row {wall} s > invocation {invocation} s"
+    );
 }

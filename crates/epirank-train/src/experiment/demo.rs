@@ -98,6 +98,9 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
 
     stage("3/4 frozen EfficientNet-Lite0 features (extracted once)");
     let mut preset = PresetName::Cpu.preset();
+    // The backbone stage (about 20 min at 500 instances) does not fit the
+    // demo's ten minutes: its rows train the heads on the ImageNet maps.
+    preset.train_backbone = false;
     let sd = SettingData::load(
         &ret,
         &out.join("cache"),

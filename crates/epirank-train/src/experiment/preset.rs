@@ -150,7 +150,8 @@ impl PresetName {
                     name: "paper-co3d".into(),
                     global_backbone: whole_network(&global),
                     global,
-                    train_backbone: false,
+                    // "R50 (trained)": the whole network trains.
+                    train_backbone: true,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         ..rrt.clone()
@@ -178,7 +179,8 @@ impl PresetName {
                     name: "paper-sop".into(),
                     global_backbone: whole_network(&global),
                     global,
-                    train_backbone: false,
+                    // "R50 (trained)": the whole network trains.
+                    train_backbone: true,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         ..rrt.clone()
@@ -236,7 +238,10 @@ impl PresetName {
                         },
                         finetune_backbone: true,
                     },
-                    train_backbone: false,
+                    // Lever d wins on validation in both settings (README, Table 1
+                    // with the trained backbone): the `global-trained` row
+                    // trains the backbone after the head.
+                    train_backbone: true,
                     finetune: RerankConfig {
                         stage: Stage::Finetune,
                         epochs: 1,

@@ -629,14 +629,21 @@ pub fn run_row(
         }
         Method::GlobalTrained => {
             let gg = GroupGlobal::of(sd, preset, seed, group)?;
+            // Training time from the runs' logs (also for runs finished by
+            // an earlier invocation), evaluation time from here: `t0` would
+            // count this invocation's training twice.
+            let t1 = Instant::now();
             let test = &gg.data(sd).test;
             let g = global_descriptors(&gg.model, test);
             let gv = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
             let met = ranked_metrics(&dir, sd, descriptor_ranks(&gv, 128, &test.labels, None)?)?;
             let trained: f64 = gg.runs.iter().map(logged_seconds).sum();
-            let wall = trained + t0.elapsed().as_secs_f64();
+            let wall = trained + t1.elapsed().as_secs_f64();
             let mut r = row_json(method, sd.setting, seed, &met, None, wall);
-            let last = gg.runs.last().expect("the head's run");
+            let last = gg
+                .runs
+                .last()
+                .expect("the head's run, or the backbone's after it");
             r["selected_epoch"] = json!(last.best()?.map(|b| b.epoch));
             if let Some(t) = &gg.through {
                 r["backbone"] = json!(t.backbone);

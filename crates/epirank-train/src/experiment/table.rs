@@ -255,6 +255,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("preset.json");
         let mut p = PresetName::Cpu.preset();
+        p.train_backbone = false;
         let off = preset_record(&p).unwrap();
         assert!(off.get("train_backbone").is_none() && off.get("global_backbone").is_none());
         check_preset(&path, &off).unwrap();
@@ -269,6 +270,7 @@ mod tests {
             "{err}"
         );
         let mut q = PresetName::Cpu.preset();
+        q.train_backbone = false;
         q.override_rrt(Some(7), None);
         let err = check_preset(&path, &preset_record(&q).unwrap())
             .unwrap_err()
