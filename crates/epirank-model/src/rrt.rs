@@ -674,7 +674,12 @@ mod tests {
         }
         let out = r.forward(&x.0, &x.1, None, Some(HeadReduction::Mean));
         let a12 = out.a12.expect("a12");
-        let loss = (&out.logits - 1.0).square().sum(Kind::Float) + a12.sigmoid().mean(Kind::Float);
+        // The target sits far from the logits (≈ ±1 on this random model):
+        // near them the classifier bias's gradient 2·Σ(l − target) would be
+        // a difference of close numbers, and bf16's per-logit error of a
+        // few hundredths a large share of it (seen on a CI runner: −0.50
+        // vs −0.59 with a target of 1).
+        let loss = (&out.logits - 4.0).square().sum(Kind::Float) + a12.sigmoid().mean(Kind::Float);
         loss.backward();
         let grads = vars.iter().map(|(_, v)| v.grad().copy()).collect();
         (out.logits.detach(), a12.detach(), grads)
