@@ -107,11 +107,15 @@ pub fn lite0_fingerprint() -> Result<String> {
     backbone_fingerprint(&m)
 }
 
-/// The default folder of the augmentation cache of `manifest`.
+/// The default folder of the augmentation cache of `manifest` through the
+/// backbone whose [`backbone_fingerprint`] is `backbone`: keyed on the
+/// backbone like the feature caches, so runs on different backbones (the
+/// seeds of a trained backbone) each get their own instead of being refused.
 pub fn aug_cache_dir(
     cache_dir: &Path,
     manifest: &Manifest,
     masked: bool,
+    backbone: &str,
     views: usize,
     seed: u64,
 ) -> PathBuf {
@@ -120,7 +124,7 @@ pub fn aug_cache_dir(
     let digest = Sha256::digest(manifest.hash.as_bytes());
     let short: String = digest.iter().take(6).map(|b| format!("{b:02x}")).collect();
     cache_dir.join(format!(
-        "aug-{short}{}-v{views}-seed{seed}",
+        "aug-{short}{}-bb{backbone}-v{views}-seed{seed}",
         if masked { "-masked" } else { "" }
     ))
 }
@@ -367,7 +371,8 @@ mod tests {
         let (train, test) = tiny(tmp.path());
         tch::manual_seed(0);
         let model = small_rrt();
-        let dir = aug_cache_dir(tmp.path(), &train, false, 2, 7);
+        let fp = backbone_fingerprint(&model).unwrap();
+        let dir = aug_cache_dir(tmp.path(), &train, false, &fp, 2, 7);
         let n = train.len();
         let c = aug_cache(&model, &train, false, 2, 7, &dir).unwrap();
         assert_eq!((c.len(), c.maps.size()[0]), (2 * n, 2 * n as i64));
@@ -406,6 +411,12 @@ mod tests {
             .err()
             .expect("refused");
         assert!(e.to_string().contains("another backbone"), "{e}");
+        // ... while its default folder is its own.
+        let other_fp = backbone_fingerprint(&other_model).unwrap();
+        assert_ne!(
+            aug_cache_dir(tmp.path(), &train, false, &other_fp, 2, 7),
+            dir
+        );
         let e = aug_cache(&model, &train, false, 3, 7, &dir)
             .err()
             .expect("refused");

@@ -470,6 +470,7 @@ pub fn rrt_model(
             &sd.cache_dir,
             &sd.train_manifest,
             sd.masked,
+            &backbone_fingerprint(&m)?,
             cfg.aug_views,
             AUG_SEED,
         );
