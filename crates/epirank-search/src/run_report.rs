@@ -19,6 +19,7 @@ use base64::Engine as _;
 use epirank_data::manifest::Manifest;
 use epirank_retrieval::metrics::{r_at_1_by_overlap, OverlapRecall};
 use epirank_retrieval::QueryRanks;
+use epirank_train::curves::render_png;
 use plotters::prelude::*;
 use serde_json::Value;
 
@@ -118,13 +119,8 @@ fn chart_png(
     curves: &[Curve],
     x: (f64, f64),
 ) -> Result<Vec<u8>> {
-    plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular()).ok();
-    let (w, h) = (720u32, 420u32);
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+    render_png(720, 420, |root| {
         let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing: {e}");
-        root.fill(&WHITE).map_err(e)?;
         let ys = curves.iter().flat_map(|c| c.1.iter().map(|p| p.1));
         let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| {
             (a.min(y), b.max(y))
@@ -137,7 +133,7 @@ fn chart_png(
         } else {
             (0.0, 1.0)
         };
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 16))
             .margin(12)
             .x_label_area_size(34)
@@ -182,12 +178,8 @@ fn chart_png(
             .position(SeriesLabelPosition::LowerLeft)
             .draw()
             .map_err(e)?;
-        root.present().map_err(e)?;
-    }
-    let img = image::RgbImage::from_raw(w, h, rgb).ok_or_else(|| anyhow!("image buffer"))?;
-    let mut png = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    Ok(png)
+        Ok(())
+    })
 }
 
 fn esc(s: &str) -> String {

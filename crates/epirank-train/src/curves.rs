@@ -32,6 +32,26 @@ fn fonts() {
     });
 }
 
+/// A drawing area over an RGB bitmap, as [`render_png`] hands it out.
+pub type Canvas<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A `w`×`h` PNG: a white canvas with DejaVu Sans registered as
+/// "sans-serif", drawn by `draw`, then encoded.
+pub fn render_png(w: u32, h: u32, draw: impl FnOnce(&Canvas) -> Result<()>) -> Result<Vec<u8>> {
+    fonts();
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
+        draw(&root)?;
+        root.present().map_err(|e| anyhow!("drawing: {e}"))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, rgb).ok_or_else(|| anyhow!("image buffer"))?;
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    Ok(png)
+}
+
 /// A named series `(epoch, value)` of the log.
 type Series = (String, Vec<(f64, f64)>);
 
@@ -67,26 +87,16 @@ fn series(log: &[Value]) -> (Vec<Series>, Vec<Series>) {
 /// The learning curves of `log` (the records of a run's `log.jsonl`) as a
 /// PNG; `selected`: the best-validated epoch (from 0), marked.
 pub fn learning_curves_png(log: &[Value], title: &str, selected: Option<usize>) -> Result<Vec<u8>> {
-    fonts();
-    let (w, h) = (1000u32, 400u32);
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
     let (loss, val) = series(log);
     let epochs = log.len().max(1) as f64;
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
+    render_png(1000, 400, |root| {
         let root = root
             .titled(title, ("sans-serif", 18))
             .map_err(|e| anyhow!("drawing: {e}"))?;
-        let (left, right) = root.split_horizontally(w / 2);
+        let (left, right) = root.split_horizontally(root.dim_in_pixel().0 / 2);
         draw_panel(&left, "loss (log scale)", &loss, epochs, true, None)?;
-        draw_panel(&right, "validation (%)", &val, epochs, false, selected)?;
-        root.present().map_err(|e| anyhow!("drawing: {e}"))?;
-    }
-    let img = image::RgbImage::from_raw(w, h, rgb).ok_or_else(|| anyhow!("image buffer"))?;
-    let mut png = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    Ok(png)
+        draw_panel(&right, "validation (%)", &val, epochs, false, selected)
+    })
 }
 
 fn draw_panel<DB: DrawingBackend>(
@@ -265,24 +275,14 @@ pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
 /// validation (left) and test (right); one line per recipe, dashed for
 /// augmented ones.
 pub fn scaling_png(points: &[ScalingPoint], title: &str) -> Result<Vec<u8>> {
-    fonts();
-    let (w, h) = (1000u32, 420u32);
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("drawing: {e}"))?;
+    render_png(1000, 420, |root| {
         let root = root
             .titled(title, ("sans-serif", 18))
             .map_err(|e| anyhow!("drawing: {e}"))?;
-        let (left, right) = root.split_horizontally(w / 2);
+        let (left, right) = root.split_horizontally(root.dim_in_pixel().0 / 2);
         scaling_panel(&left, "validation R@1 (%)", points, |p| p.val)?;
-        scaling_panel(&right, "test R@1 (%)", points, |p| p.test)?;
-        root.present().map_err(|e| anyhow!("drawing: {e}"))?;
-    }
-    let img = image::RgbImage::from_raw(w, h, rgb).ok_or_else(|| anyhow!("image buffer"))?;
-    let mut png = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
-    Ok(png)
+        scaling_panel(&right, "test R@1 (%)", points, |p| p.test)
+    })
 }
 
 fn scaling_panel<DB: DrawingBackend>(
