@@ -247,6 +247,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             let device = device.resolve()?;
             let precision = precision.unwrap_or_else(|| Precision::fast_for(device));
+            super::warn_precision(precision, device);
             let b = epirank_search::bench::bench_rerank(pairs, precision, warmup, iters, device)?;
             let peak = if peak {
                 Some(epirank_search::bench::gemm_peak(
@@ -292,6 +293,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
             let device = device.resolve()?;
             let precision = precision.unwrap_or_else(|| Precision::fast_for(device));
+            super::warn_precision(precision, device);
             let g = epirank_search::bench::gemm_peak(size, precision, iters, device)?;
             if json {
                 let v = serde_json::json!({
@@ -346,8 +348,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
             if batch == 0 || iters == 0 {
                 anyhow::bail!("--batch and --iters must be at least 1");
             }
-            let t =
-                epirank_train::bench::rrt_step(batch, warmup, iters, precision, device.resolve()?)?;
+            let t = {
+                let device = device.resolve()?;
+                super::warn_precision(precision, device);
+                epirank_train::bench::rrt_step(batch, warmup, iters, precision, device)?
+            };
             if json {
                 let v = serde_json::json!({
                     "bench": "rrt-step", "impl": "epirank", "batch": t.batch,

@@ -14,3 +14,12 @@ pub mod search;
 pub mod synth;
 pub mod train;
 pub mod zero_shot;
+
+/// Warns on stderr when `precision` will be emulated on `device` (bf16 on a
+/// CPU without native bf16): slower than fp32, and numbers unlike a bf16
+/// machine's.
+pub fn warn_precision(precision: epirank_model::precision::Precision, device: tch::Device) {
+    if let Some(w) = precision.emulation_warning(device) {
+        eprintln!("warning: {w}");
+    }
+}

@@ -253,6 +253,7 @@ pub fn run(a: SearchArgs) -> Result<()> {
             Score::Fused { .. } => Precision::fast_for(device),
             Score::Logit => Precision::Fp32,
         });
+        super::warn_precision(precision, device);
         Reranker::new(&ex.model, *score, precision)
     });
     let opt = SearchOptions {
