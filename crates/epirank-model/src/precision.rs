@@ -59,7 +59,7 @@ impl Precision {
 
     /// What a user who asked for this precision on `device` should know:
     /// bf16 on a CPU without native bf16 arithmetic is emulated — measured
-    /// 2.3× slower than fp32 per RRT training step on an AVX-512 Xeon
+    /// 2.4× slower than fp32 per RRT training step on an AVX-512 Xeon
     /// without AVX-512 BF16 — and its rounding differs from a native bf16
     /// machine's, so runs made there do not match them. `None` otherwise.
     pub fn emulation_warning(self, device: Device) -> Option<String> {

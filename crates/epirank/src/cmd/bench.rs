@@ -246,8 +246,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 anyhow::bail!("--pairs and --iters must be at least 1");
             }
             let device = device.resolve()?;
-            let precision = precision.unwrap_or_else(|| Precision::fast_for(device));
-            super::warn_precision(precision, device);
+            let precision = super::precision_for(precision, device);
             let b = epirank_search::bench::bench_rerank(pairs, precision, warmup, iters, device)?;
             let peak = if peak {
                 Some(epirank_search::bench::gemm_peak(
@@ -292,8 +291,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 anyhow::bail!("--size and --iters must be at least 1");
             }
             let device = device.resolve()?;
-            let precision = precision.unwrap_or_else(|| Precision::fast_for(device));
-            super::warn_precision(precision, device);
+            let precision = super::precision_for(precision, device);
             let g = epirank_search::bench::gemm_peak(size, precision, iters, device)?;
             if json {
                 let v = serde_json::json!({

@@ -124,8 +124,6 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         ExperimentCommand::ZeroShot(a) => super::zero_shot::run(a),
         ExperimentCommand::Table1(a) => {
             let device = a.device.resolve()?;
-            let precision = a.precision.unwrap_or_else(|| Precision::fast_for(device));
-            super::warn_precision(precision, device);
             let t = table1(&Table1Config {
                 data: a.data,
                 out: a.out.clone(),
@@ -136,7 +134,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 cache_dir: a.cache_dir,
                 device,
                 rrt_epochs: a.rrt_epochs,
-                precision: Some(precision),
+                precision: Some(super::precision_for(a.precision, device)),
                 image_size: a.image_size,
                 train_backbone: a.train_backbone,
             })?;

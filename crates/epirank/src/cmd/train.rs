@@ -206,8 +206,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             }
             set(&mut cfg.label_smoothing, a.label_smoothing);
             set(&mut cfg.aug_views, a.aug_views);
-            cfg.precision = a.precision.unwrap_or_else(|| Precision::fast_for(device));
-            super::warn_precision(cfg.precision, device);
+            cfg.precision = super::precision_for(a.precision, device);
             if let Some(p) = &a.pseudo_geometry {
                 if !p.is_file() {
                     anyhow::bail!(
