@@ -42,6 +42,14 @@ def complete(group):
     return bool(rs) and all((r / "metrics.json").is_file() for r in rs)
 
 
+def keeps(f, group):
+    """Whether `save` keeps file `f` of `group`: a row's own `metrics.json`
+    (`group/<method>/metrics.json`), or a run's config, log or state
+    (deeper down)."""
+    row_level = f.parent.parent == group
+    return f.name == "metrics.json" if row_level else f.name in RUN_FILES
+
+
 def copy(src, dst, overwrite):
     if dst.exists() and not overwrite:
         if dst.read_bytes() != src.read_bytes():
@@ -65,21 +73,21 @@ def save(src, dst):
         kept += 1
         rel = g.relative_to(src)
         for f in sorted(g.rglob("*")):
-            if f.is_file() and (f.name == "metrics.json" and f.parent.parent == g or f.name in RUN_FILES and f.parent.parent != g):
+            if f.is_file() and keeps(f, g):
                 n += copy(f, dst / rel / f.relative_to(g), overwrite=True)
     print(f"kept {kept} complete row groups ({skipped} unfinished left out), {n} files written under {dst}")
 
 
-def restore(dst, src):
+def restore(kept_dir, runs_dir):
     n = 0
-    if (dst / "preset.json").is_file():
-        n += copy(dst / "preset.json", src / "preset.json", overwrite=False)
-    for g in groups(dst):
-        rel = g.relative_to(dst)
+    if (kept_dir / "preset.json").is_file():
+        n += copy(kept_dir / "preset.json", runs_dir / "preset.json", overwrite=False)
+    for g in groups(kept_dir):
+        rel = g.relative_to(kept_dir)
         for r in rows(g):
             if (r / "metrics.json").is_file():
-                n += copy(r / "metrics.json", src / rel / r.name / "metrics.json", overwrite=False)
-    print(f"restored {n} files under {src}")
+                n += copy(r / "metrics.json", runs_dir / rel / r.name / "metrics.json", overwrite=False)
+    print(f"restored {n} files under {runs_dir}")
 
 
 def main():
