@@ -165,6 +165,35 @@ pub fn aug_cache(
     seed: u64,
     dir: &Path,
 ) -> Result<FeatureCache> {
+    let backbone = backbone_fingerprint(model)?;
+    open_aug_cache(model, &backbone, manifest, masked, views, seed, dir)
+}
+
+/// [`aug_cache`] in its default folder under `cache_dir`
+/// ([`aug_cache_dir`]), fingerprinting the backbone once for both.
+pub fn default_aug_cache(
+    model: &RetrievalModel,
+    manifest: &Manifest,
+    masked: bool,
+    views: usize,
+    seed: u64,
+    cache_dir: &Path,
+) -> Result<FeatureCache> {
+    let backbone = backbone_fingerprint(model)?;
+    let dir = aug_cache_dir(cache_dir, manifest, masked, &backbone, views, seed);
+    open_aug_cache(model, &backbone, manifest, masked, views, seed, &dir)
+}
+
+/// [`aug_cache`] with `model`'s [`backbone_fingerprint`] given.
+fn open_aug_cache(
+    model: &RetrievalModel,
+    backbone: &str,
+    manifest: &Manifest,
+    masked: bool,
+    views: usize,
+    seed: u64,
+    dir: &Path,
+) -> Result<FeatureCache> {
     if views == 0 {
         bail!("an augmentation cache needs at least one view");
     }
@@ -173,7 +202,7 @@ pub fn aug_cache(
         format: FORMAT.into(),
         manifest_hash: manifest.hash.clone(),
         manifest: manifest.source.clone(),
-        backbone: backbone_fingerprint(model)?,
+        backbone: backbone.to_owned(),
         views,
         seed,
         image_size: size,

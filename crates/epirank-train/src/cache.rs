@@ -204,10 +204,21 @@ pub fn finetuned_test_cache(
 /// 2.5× faster, README "Performance"), else the plain eval forward.
 pub(crate) fn frozen_backbone(model: &RetrievalModel) -> impl Fn(&Tensor) -> Tensor + '_ {
     let fused = model.backbone.fused();
-    move |x| match &fused {
+    move |x| eval_maps(model, fused.as_ref(), x)
+}
+
+/// `model`'s eval-mode backbone maps of `x`: through `fused` (the
+/// backbone's fused inference path, [`epirank_model::backbone::Backbone::fused`])
+/// where given, else the plain eval forward.
+pub(crate) fn eval_maps(
+    model: &RetrievalModel,
+    fused: Option<&epirank_model::backbone::lite0::Lite0Fused>,
+    x: &Tensor,
+) -> Tensor {
+    tch::no_grad(|| match fused {
         Some(f) => f.forward(x),
-        None => tch::no_grad(|| model.features(x, false)),
-    }
+        None => model.features(x, false),
+    })
 }
 
 /// Backbone maps `[N, C, s, s]` of every image of `manifest` under the

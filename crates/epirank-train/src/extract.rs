@@ -207,10 +207,7 @@ impl Extractor {
     /// Normalised images `[B, 3, S, S]` → (global `[B, D]`, local `[B, s², C]`).
     pub fn embed(&self, x: &Tensor) -> (Tensor, Tensor) {
         tch::no_grad(|| {
-            let fmap = match &self.fused {
-                Some(f) => f.forward(x),
-                None => self.model.features(x, false),
-            };
+            let fmap = crate::cache::eval_maps(&self.model, self.fused.as_ref(), x);
             let e = if self.pretrained {
                 pretrained_embedding(&fmap)
             } else {

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{json, ok, run_log, s, tiny_retrieve, untimed};
+use common::{json, ok_owned, on_data, run_log, s, tiny_retrieve, untimed};
 
 /// The tests run libtorch on both cores; one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -45,16 +45,6 @@ fn kill_when(args: &[&str], ready: impl Fn() -> bool) {
     child.wait().unwrap();
 }
 
-/// `epirank head… --data D --out O --cache-dir C extra…` as owned strings.
-fn on_data(head: &[&str], data: &Path, out: &Path, cache: &Path, extra: &[&str]) -> Vec<String> {
-    let mut v: Vec<String> = head.iter().map(|x| x.to_string()).collect();
-    for (flag, p) in [("--data", data), ("--out", out), ("--cache-dir", cache)] {
-        v.extend([flag.to_string(), s(p).to_string()]);
-    }
-    v.extend(extra.iter().map(|x| x.to_string()));
-    v
-}
-
 /// Runs `args(straight)` uninterrupted; runs `args(killed)` until
 /// `ready()`, kills it, checks that `finished` (the file a complete run
 /// writes last) is absent, and re-runs it to the end.
@@ -65,8 +55,7 @@ fn straight_then_killed(
     finished: &Path,
     ready: impl Fn() -> bool,
 ) {
-    let run = |v: Vec<String>| ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
-    run(args(straight));
+    ok_owned(&args(straight));
     let a = args(killed);
     kill_when(&a.iter().map(String::as_str).collect::<Vec<_>>(), ready);
     assert!(
@@ -74,7 +63,7 @@ fn straight_then_killed(
         "a killed run left {} (it looks finished)",
         finished.display()
     );
-    run(a);
+    ok_owned(&a);
 }
 
 /// Every file under `root` by relative path, with its bytes.

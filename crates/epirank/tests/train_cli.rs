@@ -6,7 +6,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{fails, json, ok, run_log, s, tiny_retrieve, untimed};
+use common::{fails, fails_owned, json, ok, ok_owned, on_data, run_log, s, tiny_retrieve, untimed};
 use serde_json::Value;
 
 /// The tests of this file each run training processes on both cores; one
@@ -29,36 +29,22 @@ fn train_resume_and_table1() {
     let dir = tempfile::tempdir().unwrap();
     let (data, _) = tiny_retrieve(dir.path(), 2, 4, 10, 64);
     let cache = dir.path().join("cache");
-    let common = |out: &Path| {
-        vec![
-            "--data".to_string(),
-            s(&data).to_string(),
-            "--out".into(),
-            s(out).to_string(),
-            "--cache-dir".into(),
-            s(&cache).to_string(),
-        ]
-    };
-    let args = |v: &[String], extra: &[&str]| -> Vec<String> {
-        v.iter()
-            .cloned()
-            .chain(extra.iter().map(|x| x.to_string()))
-            .collect()
-    };
-    let call = |v: Vec<String>| ok(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let on = |head: &[&str], out: &Path, extra: &[&str]| on_data(head, &data, out, &cache, extra);
+    let global = ["train", "global"];
+    let rerank = ["train", "rerank"];
 
     // Global head: straight, and interrupted after 1 epoch then resumed.
     let (g1, g2) = (dir.path().join("g1"), dir.path().join("g2"));
-    let mut base = vec!["train".to_string(), "global".into()];
-    base.extend(common(&g1));
-    call(args(&base, &["--epochs", "4"]));
-    let mut base2 = vec!["train".to_string(), "global".into()];
-    base2.extend(common(&g2));
-    let out = call(args(&base2, &["--epochs", "4", "--stop-after-epochs", "1"]));
+    ok_owned(&on(&global, &g1, &["--epochs", "4"]));
+    let out = ok_owned(&on(
+        &global,
+        &g2,
+        &["--epochs", "4", "--stop-after-epochs", "1"],
+    ));
     assert!(out.contains("re-run"), "{out}");
     assert!(!g2.join("metrics.json").exists());
     assert_eq!(run_log(&g2).len(), 1);
-    let out = call(args(&base2, &["--epochs", "4"]));
+    let out = ok_owned(&on(&global, &g2, &["--epochs", "4"]));
     assert!(out.contains("resuming"), "{out}");
     assert_eq!(untimed(run_log(&g1)), untimed(run_log(&g2)));
     let (m1, m2) = (
@@ -77,12 +63,7 @@ fn train_resume_and_table1() {
     }
     assert_eq!(json(&g2.join("config.json"))["seed"], 0);
     // A changed configuration on the same folder is refused.
-    let err = fails(
-        &args(&base2, &["--epochs", "4", "--lr", "0.5"])
-            .iter()
-            .map(String::as_str)
-            .collect::<Vec<_>>(),
-    );
+    let err = fails_owned(&on(&global, &g2, &["--epochs", "4", "--lr", "0.5"]));
     assert!(
         err.contains("another configuration") && err.contains("config"),
         "{err}"
@@ -90,28 +71,23 @@ fn train_resume_and_table1() {
 
     // RRT with the Epipolar Loss, interrupted and resumed, equals straight.
     let (r1, r2) = (dir.path().join("r1"), dir.path().join("r2"));
-    let rr = |out: &Path| {
-        let mut v = vec!["train".to_string(), "rerank".into()];
-        v.extend(common(out));
-        v.extend(
-            [
-                "--global",
-                s(&g1),
-                "--epi",
-                "epi",
-                "--epochs",
-                "3",
-                "--k",
-                "5",
-            ]
-            .iter()
-            .map(|x| x.to_string()),
-        );
-        v
-    };
-    call(rr(&r1));
-    call(args(&rr(&r2), &["--stop-after-epochs", "2"]));
-    call(rr(&r2));
+    let rr = [
+        "--global",
+        s(&g1),
+        "--epi",
+        "epi",
+        "--epochs",
+        "3",
+        "--k",
+        "5",
+    ];
+    ok_owned(&on(&rerank, &r1, &rr));
+    ok_owned(&on(
+        &rerank,
+        &r2,
+        &[&rr[..], &["--stop-after-epochs", "2"][..]].concat(),
+    ));
+    ok_owned(&on(&rerank, &r2, &rr));
     let (l1, l2) = (untimed(run_log(&r1)), untimed(run_log(&r2)));
     assert_eq!(l1.len(), 3);
     assert_eq!(l1, l2);
@@ -127,10 +103,10 @@ fn train_resume_and_table1() {
     // Augmented views and label smoothing: the views are cached beside the
     // frozen features (once), the run records both in its config.
     let r3 = dir.path().join("r3");
-    let mut v = vec!["train".to_string(), "rerank".into()];
-    v.extend(common(&r3));
-    v.extend(
-        [
+    ok_owned(&on(
+        &rerank,
+        &r3,
+        &[
             "--global",
             s(&g1),
             "--epochs",
@@ -141,11 +117,8 @@ fn train_resume_and_table1() {
             "0.1",
             "--k",
             "5",
-        ]
-        .iter()
-        .map(|x| x.to_string()),
-    );
-    call(v.clone());
+        ],
+    ));
     let aug: Vec<_> = std::fs::read_dir(&cache)
         .unwrap()
         .filter_map(|e| e.ok())
@@ -161,14 +134,12 @@ fn train_resume_and_table1() {
     // Table 1: every row, both settings, one seed; then a re-run reads the
     // rows back.
     let t1 = dir.path().join("t1");
-    let mut v = vec!["experiment".to_string(), "table1".into()];
-    v.extend(common(&t1));
-    v.extend(
-        ["--seeds", "1", "--rrt-epochs", "5"]
-            .iter()
-            .map(|x| x.to_string()),
+    let v = on(
+        &["experiment", "table1"],
+        &t1,
+        &["--seeds", "1", "--rrt-epochs", "5"],
     );
-    let out = call(v.clone());
+    let out = ok_owned(&v);
     assert!(out.contains("table1.md"), "{out}");
     let summary = json(&t1.join("summary.json"));
     let rows = summary["rows"].as_array().unwrap();
@@ -234,7 +205,7 @@ fn train_resume_and_table1() {
     ] {
         assert!(table.contains(label), "{label} missing:\n{table}");
     }
-    let again = call(v);
+    let again = ok_owned(&v);
     assert!(
         !again.contains("epoch"),
         "a finished table re-trained:\n{again}"
@@ -476,6 +447,12 @@ fn a_448_px_global_head_gives_a_14_by_14_rrt_with_the_epipolar_loss() {
     assert!(agree > 0.0 && chance > 0.0 && chance < 100.0, "{m}");
     let model = json(&r.join("model.safetensors.json"));
     assert_eq!(model["config"]["image_size"], 448, "{model}");
+    // The preset's λ (2e-4, for 7×7 tokens) keeps its per-cell weight on
+    // the 16× as many cells of 14×14.
+    let lambda = json(&r.join("config.json"))["config"]["lambda"]
+        .as_f64()
+        .unwrap();
+    assert!((lambda - 2e-4 / 16.0).abs() < 1e-12, "λ {lambda}");
     // Sizes the backbone's stride does not divide are refused, naming the rule.
     let err = fails(&[
         "train",

@@ -24,7 +24,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use tch::Device;
 
-use super::{run_row, table1_markdown, Method, PresetName, SettingData};
+use super::{run_row, table1_markdown, Groups, Method, PresetName, SettingData};
 use crate::output::{emit, write_atomic, write_json, Bar};
 use crate::shipped::{check_test_split, shipped_rows};
 
@@ -142,13 +142,14 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
     preset.lambdas = vec![preset.rrt.lambda];
     let group = out.join("rows").join(format!("seed-{}", cfg.seed));
     let mut rows = Vec::new();
+    let mut groups = Groups::default();
     for m in [
         Method::GlobalPretrained,
         Method::GlobalTrained,
         Method::RrtFrozen,
         Method::RrtEpi,
     ] {
-        let mut r = run_row(&sd, &preset, m, cfg.seed, &group)?;
+        let mut r = run_row(&mut groups, &sd, &preset, m, cfg.seed, &group)?;
         if m == Method::GlobalPretrained {
             r["wall_s"] = json!(r["wall_s"].as_f64().unwrap_or(0.0) + sd.extract_s);
         }

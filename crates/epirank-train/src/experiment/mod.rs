@@ -45,9 +45,9 @@ mod table;
 
 pub use data::{FrozenBackbone, SettingData};
 pub use demo::{default_shipped, demo, DemoConfig};
-pub use preset::{Preset, PresetName};
+pub use preset::{lambda_grid_factor, Preset, PresetName, REFERENCE_GRID};
 pub use rows::{
-    global_backbone_model, global_model, rrt_model, run_row, Globals, Method, RANKS_FORMAT,
+    global_backbone_model, global_model, rrt_model, run_row, Globals, Groups, Method, RANKS_FORMAT,
 };
 pub use stage::{
     method_name, model_of, rerank_config, train_global, train_rerank, StageOutcome, StageRun,

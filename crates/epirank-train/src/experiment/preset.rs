@@ -63,6 +63,17 @@ pub enum PresetName {
 /// costs about 15 s on 2 cores.
 const GLOBAL_EPOCHS: usize = 300;
 
+/// The token grid the presets' epipolar weights are given for (224 px).
+pub const REFERENCE_GRID: i64 = 7;
+
+/// What a preset's λ is multiplied by on a `grid`×`grid` token grid: L_EPI
+/// and L_MaxEPI are sums over the `grid⁴` attention cells of each
+/// direction, so `(REFERENCE_GRID / grid)⁴` keeps each cell's weight
+/// against the match loss (1/16 at 448 px).
+pub fn lambda_grid_factor(grid: i64) -> f64 {
+    (REFERENCE_GRID as f64 / grid as f64).powi(4)
+}
+
 fn sgd(lr: f64, wd: f64, decay_every: usize) -> OptimSpec {
     OptimSpec {
         rule: Rule::SGD_NESTEROV,
@@ -99,6 +110,22 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
 }
 
 impl Preset {
+    /// Rescales the epipolar weights (the rows' λ and the sweep) from the
+    /// 7×7 token grid they are given for to `grid`×`grid` tokens
+    /// ([`lambda_grid_factor`]). Returns the factor.
+    pub fn scale_lambdas_to_grid(&mut self, grid: i64) -> f64 {
+        let f = lambda_grid_factor(grid);
+        if f != 1.0 {
+            for c in [&mut self.rrt, &mut self.finetune] {
+                c.lambda *= f;
+            }
+            for l in &mut self.lambdas {
+                *l *= f;
+            }
+        }
+        f
+    }
+
     /// Replaces the frozen RRT's epochs (its schedule stretched to them)
     /// and the RRT's training precision (both stages) where given.
     pub fn override_rrt(&mut self, epochs: Option<usize>, precision: Option<Precision>) {
@@ -261,5 +288,26 @@ impl PresetName {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lambdas_keep_their_per_cell_weight_on_a_finer_grid() {
+        let base = PresetName::Cpu.preset();
+        let mut same = base.clone();
+        assert_eq!(same.scale_lambdas_to_grid(REFERENCE_GRID), 1.0);
+        assert_eq!(same.lambdas, base.lambdas);
+        let mut fine = base.clone();
+        // 14×14 tokens: 16× the cells of each direction's sum.
+        assert_eq!(fine.scale_lambdas_to_grid(14), 1.0 / 16.0);
+        for (a, b) in fine.lambdas.iter().zip(&base.lambdas) {
+            assert!((a * 16.0 - b).abs() < 1e-12 * b, "{a} vs {b}");
+        }
+        assert!((fine.rrt.lambda * 16.0 - base.rrt.lambda).abs() < 1e-12);
+        assert!((fine.finetune.lambda * 16.0 - base.finetune.lambda).abs() < 1e-12);
     }
 }

@@ -1,7 +1,8 @@
 //! One Table 1 row of one seed: train it (in a resumable run folder, or
 //! read the finished one back) and evaluate it into `metrics.json`.
 
-use std::path::Path;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -12,7 +13,7 @@ use serde_json::{json, Value};
 use tch::{Device, Tensor};
 
 use super::{FrozenBackbone, Preset, SettingData, KS};
-use crate::augment::{aug_cache, aug_cache_dir, backbone_fingerprint, AUG_SEED};
+use crate::augment::{backbone_fingerprint, default_aug_cache, AUG_SEED};
 use crate::cache::{finetuned_test_cache, normalization};
 use crate::evaluate::{attention_agreement, rescore, Epe, Score};
 use crate::extract::{lite0_weights, sha256_file};
@@ -254,6 +255,31 @@ impl GroupGlobal {
     }
 }
 
+/// Each row group's [`GroupGlobal`], made once per invocation: a group's
+/// rows share its global model and the setting's data through its
+/// backbone, which would otherwise be loaded (caches, checkpoints,
+/// fingerprint) again for every row.
+#[derive(Default)]
+pub struct Groups(HashMap<PathBuf, GroupGlobal>);
+
+impl Groups {
+    /// The group in folder `group` (trained, resumed or loaded the first
+    /// time it is asked for).
+    pub fn get(
+        &mut self,
+        sd: &SettingData,
+        preset: &Preset,
+        seed: u64,
+        group: &Path,
+    ) -> Result<&GroupGlobal> {
+        if !self.0.contains_key(group) {
+            let g = GroupGlobal::of(sd, preset, seed, group)?;
+            self.0.insert(group.to_path_buf(), g);
+        }
+        Ok(&self.0[group])
+    }
+}
+
 /// Trains (or resumes, or loads) the global head of a row group; the model
 /// is its best validated epoch.
 pub fn global_model(
@@ -466,21 +492,13 @@ pub fn rrt_model(
         if finetune {
             bail!("augmented views (aug_views) are for the frozen stage; the finetune stage augments in the loop");
         }
-        let dir = aug_cache_dir(
-            &sd.cache_dir,
-            &sd.train_manifest,
-            sd.masked,
-            &backbone_fingerprint(&m)?,
-            cfg.aug_views,
-            AUG_SEED,
-        );
-        let aug = aug_cache(
+        let aug = default_aug_cache(
             &m,
             &sd.train_manifest,
             sd.masked,
             cfg.aug_views,
             AUG_SEED,
-            &dir,
+            &sd.cache_dir,
         )?;
         task = task.with_views(&aug)?;
     }
@@ -591,7 +609,9 @@ fn pick_lambda(
 }
 
 /// Runs (or reads back) one row of one seed; writes `<dir>/metrics.json`.
+/// `groups` holds the row groups this invocation has loaded.
 pub fn run_row(
+    groups: &mut Groups,
     sd: &SettingData,
     preset: &Preset,
     method: Method,
@@ -629,7 +649,7 @@ pub fn run_row(
             )
         }
         Method::GlobalTrained => {
-            let gg = GroupGlobal::of(sd, preset, seed, group)?;
+            let gg = groups.get(sd, preset, seed, group)?;
             // Training time from the runs' logs (also for runs finished by
             // an earlier invocation), evaluation time from here: `t0` would
             // count this invocation's training twice.
@@ -651,7 +671,7 @@ pub fn run_row(
             }
             r
         }
-        _ => rrt_row(sd, preset, method, seed, group)?,
+        _ => rrt_row(groups, sd, preset, method, seed, group)?,
     };
     std::fs::create_dir_all(&dir)?;
     write_json(&done, &row)?;
@@ -662,6 +682,7 @@ pub fn run_row(
 /// the finetune and fused rows after `rrt-frozen`), reranking the test
 /// split's global top-K.
 fn rrt_row(
+    groups: &mut Groups,
     sd: &SettingData,
     preset: &Preset,
     method: Method,
@@ -673,7 +694,7 @@ fn rrt_row(
     if fused && sd.val_queries == 0 {
         bail!("{} chooses its epoch and weight on the validation split, and this training split has too few instances to carve one (at least {MIN_INSTANCES_FOR_VAL} are needed)", method.name());
     }
-    let gg = GroupGlobal::of(sd, preset, seed, group)?;
+    let gg = groups.get(sd, preset, seed, group)?;
     let sd = gg.data(sd);
     let globals = Globals::of(&gg.model, sd);
     let frozen = || {

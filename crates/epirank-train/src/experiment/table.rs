@@ -10,7 +10,7 @@ use epirank_model::precision::Precision;
 use serde_json::{json, Value};
 use tch::Device;
 
-use super::{run_row, Method, Preset, PresetName, SettingData};
+use super::{run_row, Groups, Method, Preset, PresetName, SettingData};
 use crate::output::{write_atomic, write_json};
 
 /// The two settings of Table 1: full images, or backgrounds masked out.
@@ -55,6 +55,9 @@ pub struct Table1Config {
     pub image_size: u32,
     /// Override of the preset's `train_backbone`.
     pub train_backbone: Option<bool>,
+    /// Override of the preset's λ sweep, taken as given (not rescaled to
+    /// the token grid).
+    pub lambdas: Option<Vec<f64>>,
 }
 
 /// Runs `methods` × `settings` × seeds into `out` (per setting, each row
@@ -78,6 +81,34 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     if let Some(b) = a.train_backbone {
         preset.train_backbone = b;
     }
+    let grid = epirank_model::model::ModelConfig {
+        image_size: a.image_size,
+        ..Default::default()
+    }
+    .grid();
+    match &a.lambdas {
+        Some(l) => {
+            if l.is_empty() || l.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                bail!("--lambdas takes one or more positive numbers, got {l:?}");
+            }
+            preset.lambdas = l.clone();
+            if let [one] = l.as_slice() {
+                preset.rrt.lambda = *one;
+                preset.finetune.lambda = *one;
+            }
+        }
+        None => {
+            let f = preset.scale_lambdas_to_grid(grid);
+            if f != 1.0 {
+                let sweep: Vec<String> = preset.lambdas.iter().map(|l| format!("{l:e}")).collect();
+                crate::output::emit(&format!(
+                    "λ sweep {}: the preset's values ×{f} for {grid}×{grid} tokens (the epipolar sums run over {}× the 7×7 cells)\n",
+                    sweep.join(", "),
+                    (1.0 / f).round()
+                ));
+            }
+        }
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let recorded = preset_record(&preset)?;
     check_preset(&a.out.join("preset.json"), &recorded)?;
@@ -95,11 +126,12 @@ pub fn table1(a: &Table1Config) -> Result<String> {
             a.device,
         )?;
         settings.push(sd.setting);
+        let mut groups = Groups::default();
         // Rows outer, seeds inner: see `Method::RUN_ORDER`.
         for &m in &methods {
             for seed in 0..a.seeds {
                 let group = a.out.join(sd.setting).join(format!("seed-{seed}"));
-                rows.push(run_row(&sd, &preset, m, seed, &group)?);
+                rows.push(run_row(&mut groups, &sd, &preset, m, seed, &group)?);
             }
         }
     }

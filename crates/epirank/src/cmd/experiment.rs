@@ -85,6 +85,11 @@ pub struct Table1Args {
     /// every RRT row on that backbone's frozen maps. Default: the preset's `train_backbone`.
     #[arg(long)]
     pub train_backbone: Option<bool>,
+    /// The values of λ the epipolar rows sweep (each keeps the best on validation), taken as
+    /// given. Default: the preset's, given for 7×7 tokens and scaled by 1/16 at 448 px (the
+    /// epipolar sums run over 16× the cells there).
+    #[arg(long, value_delimiter = ',')]
+    pub lambdas: Option<Vec<f64>>,
     #[command(flatten)]
     pub device: DeviceOpts,
 }
@@ -137,6 +142,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 precision: Some(super::precision_for(a.precision, device)),
                 image_size: a.image_size,
                 train_backbone: a.train_backbone,
+                lambdas: a.lambdas,
             })?;
             emit(&format!(
                 "\n{t}\nresults: {}/table1.md, {}/summary.json\n",

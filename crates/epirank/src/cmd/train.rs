@@ -10,7 +10,8 @@ use clap::{Args, Subcommand};
 use epirank_model::model::DEFAULT_IMAGE_SIZE;
 use epirank_model::precision::Precision;
 use epirank_train::experiment::{
-    rerank_config, train_global, train_rerank, PresetName, StageOutcome, StageRun,
+    lambda_grid_factor, model_of, rerank_config, train_global, train_rerank, PresetName,
+    StageOutcome, StageRun,
 };
 use epirank_train::output::emit;
 use epirank_train::rerank::{EpiLoss, Stage};
@@ -112,7 +113,9 @@ struct RerankArgs {
     stage: Stage,
     #[arg(long, value_enum, default_value_t = EpiLoss::None)]
     epi: EpiLoss,
-    /// Weight λ of the epipolar term.
+    /// Weight λ of the epipolar term, taken as given. Default: the preset's, which is for 7×7
+    /// tokens and is scaled by 1/16 on a 448 px global model's 14×14 (the term sums over 16×
+    /// the cells there).
     #[arg(long)]
     lambda: Option<f64>,
     /// Epoch from which the epipolar term is on (two-stage schedule; default 0).
@@ -221,7 +224,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 cfg.select = epirank_train::rerank::Selection::Fused;
             }
             set(&mut cfg.optim.lr, c.lr);
-            set(&mut cfg.lambda, a.lambda);
+            match a.lambda {
+                Some(l) => cfg.lambda = l,
+                None => scale_default_lambda(&mut cfg, &a.global),
+            }
             set(&mut cfg.epi_from_epoch, a.epi_from_epoch);
             set(&mut cfg.batch, a.batch);
             if a.epi_lr.is_some() {
@@ -250,4 +256,22 @@ pub fn run(args: TrainArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The preset's λ (given for 7×7 tokens) on the token grid of the global
+/// model `global` ([`epirank_train::experiment::lambda_grid_factor`]). A
+/// model whose config cannot be read is left to `train rerank` to report.
+fn scale_default_lambda(cfg: &mut epirank_train::rerank::RerankConfig, global: &std::path::Path) {
+    let Ok(c) = epirank_model::model::RetrievalModel::read_config(&model_of(global)) else {
+        return;
+    };
+    let f = lambda_grid_factor(c.grid());
+    if f != 1.0 && cfg.epi != EpiLoss::None {
+        cfg.lambda *= f;
+        emit(&format!(
+            "λ {:e}: the preset's ×{f} for {g}×{g} tokens (--lambda sets it as given)\n",
+            cfg.lambda,
+            g = c.grid()
+        ));
+    }
 }

@@ -30,6 +30,32 @@ pub fn fails(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// [`ok`] on owned arguments.
+pub fn ok_owned(args: &[String]) -> String {
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// [`fails`] on owned arguments.
+pub fn fails_owned(args: &[String]) -> String {
+    fails(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// `epirank head… --data D --out O --cache-dir C extra…` as owned arguments.
+pub fn on_data(
+    head: &[&str],
+    data: &Path,
+    out: &Path,
+    cache: &Path,
+    extra: &[&str],
+) -> Vec<String> {
+    let mut v: Vec<String> = head.iter().map(|x| x.to_string()).collect();
+    for (flag, p) in [("--data", data), ("--out", out), ("--cache-dir", cache)] {
+        v.extend([flag.to_string(), s(p).to_string()]);
+    }
+    v.extend(extra.iter().map(|x| x.to_string()));
+    v
+}
+
 /// A path as a `&str` argument.
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("UTF-8 path")
