@@ -154,24 +154,11 @@ fn view_camera(m: &Manifest, i: usize, seed: u64, v: usize, size: u32) -> Result
 }
 
 /// Opens (building what is missing) the augmentation cache of `manifest`
-/// in `dir` through `model`'s backbone: `views` views per image, as a
-/// [`FeatureCache`] of `views × N` maps, view-major (entry `v·N + i` is view
-/// `v` of image `i`), labels and cameras alike.
+/// through `model`'s backbone in its folder under `cache_dir`
+/// ([`aug_cache_dir`]): `views` views per image, as a [`FeatureCache`] of
+/// `views × N` maps, view-major (entry `v·N + i` is view `v` of image `i`),
+/// labels and cameras alike.
 pub fn aug_cache(
-    model: &RetrievalModel,
-    manifest: &Manifest,
-    masked: bool,
-    views: usize,
-    seed: u64,
-    dir: &Path,
-) -> Result<FeatureCache> {
-    let backbone = backbone_fingerprint(model)?;
-    open_aug_cache(model, &backbone, manifest, masked, views, seed, dir)
-}
-
-/// [`aug_cache`] in its default folder under `cache_dir`
-/// ([`aug_cache_dir`]), fingerprinting the backbone once for both.
-pub fn default_aug_cache(
     model: &RetrievalModel,
     manifest: &Manifest,
     masked: bool,
@@ -184,7 +171,9 @@ pub fn default_aug_cache(
     open_aug_cache(model, &backbone, manifest, masked, views, seed, &dir)
 }
 
-/// [`aug_cache`] with `model`'s [`backbone_fingerprint`] given.
+/// [`aug_cache`] in folder `dir`, with `backbone` the
+/// [`backbone_fingerprint`] of `model`: refuses a folder made from another
+/// manifest, backbone or setting.
 fn open_aug_cache(
     model: &RetrievalModel,
     backbone: &str,
@@ -402,8 +391,24 @@ mod tests {
         let model = small_rrt();
         let fp = backbone_fingerprint(&model).unwrap();
         let dir = aug_cache_dir(tmp.path(), &train, false, &fp, 2, 7);
+        // The cache in `dir`, whatever the model's own folder would be.
+        let open = |m: &RetrievalModel, man: &Manifest, views: usize| {
+            open_aug_cache(
+                m,
+                &backbone_fingerprint(m).unwrap(),
+                man,
+                false,
+                views,
+                7,
+                &dir,
+            )
+        };
         let n = train.len();
-        let c = aug_cache(&model, &train, false, 2, 7, &dir).unwrap();
+        let c = aug_cache(&model, &train, false, 2, 7, tmp.path()).unwrap();
+        assert!(
+            dir.join("meta.json").is_file(),
+            "made in its default folder"
+        );
         assert_eq!((c.len(), c.maps.size()[0]), (2 * n, 2 * n as i64));
         assert_eq!(c.labels[..n], c.labels[n..]);
         // Entry v·N + i is view v of image i: the map of that augmented
@@ -424,21 +429,17 @@ mod tests {
         let other = c.maps.narrow(0, i as i64, 1);
         assert!((other - cached).abs().max().double_value(&[]) > 1e-3);
         // Reopened from disk, and rebuilt after losing a view: the same.
-        let again = aug_cache(&model, &train, false, 2, 7, &dir).unwrap();
+        let again = aug_cache(&model, &train, false, 2, 7, tmp.path()).unwrap();
         assert_eq!((&again.maps - &c.maps).abs().max().double_value(&[]), 0.0);
         std::fs::remove_file(view_path(&dir, 1)).unwrap();
-        let rebuilt = aug_cache(&model, &train, false, 2, 7, &dir).unwrap();
+        let rebuilt = aug_cache(&model, &train, false, 2, 7, tmp.path()).unwrap();
         assert!((&rebuilt.maps - &c.maps).abs().max().double_value(&[]) < 1e-5);
         // Another manifest or another backbone in this folder is refused.
-        let e = aug_cache(&model, &test, false, 2, 7, &dir)
-            .err()
-            .expect("refused");
+        let e = open(&model, &test, 2).err().expect("refused");
         assert!(e.to_string().contains("another manifest"), "{e}");
         tch::manual_seed(1);
         let other_model = small_rrt();
-        let e = aug_cache(&other_model, &train, false, 2, 7, &dir)
-            .err()
-            .expect("refused");
+        let e = open(&other_model, &train, 2).err().expect("refused");
         assert!(e.to_string().contains("another backbone"), "{e}");
         // ... while its default folder is its own.
         let other_fp = backbone_fingerprint(&other_model).unwrap();
@@ -446,9 +447,7 @@ mod tests {
             aug_cache_dir(tmp.path(), &train, false, &other_fp, 2, 7),
             dir
         );
-        let e = aug_cache(&model, &train, false, 3, 7, &dir)
-            .err()
-            .expect("refused");
+        let e = open(&model, &train, 3).err().expect("refused");
         assert!(e.to_string().contains("views, seed"), "{e}");
     }
 }

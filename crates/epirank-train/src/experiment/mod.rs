@@ -45,7 +45,7 @@ mod table;
 
 pub use data::{FrozenBackbone, SettingData};
 pub use demo::{default_shipped, demo, DemoConfig};
-pub use preset::{lambda_grid_factor, Preset, PresetName, REFERENCE_GRID};
+pub use preset::{lambda_grid_factor, Preset, PresetName};
 pub use rows::{
     global_backbone_model, global_model, rrt_model, run_row, Globals, Groups, Method, RANKS_FORMAT,
 };

@@ -13,7 +13,7 @@ use serde_json::{json, Value};
 use tch::{Device, Tensor};
 
 use super::{FrozenBackbone, Preset, SettingData, KS};
-use crate::augment::{backbone_fingerprint, default_aug_cache, AUG_SEED};
+use crate::augment::{aug_cache, backbone_fingerprint, AUG_SEED};
 use crate::cache::{finetuned_test_cache, normalization};
 use crate::evaluate::{attention_agreement, rescore, Epe, Score};
 use crate::extract::{lite0_weights, sha256_file};
@@ -492,7 +492,7 @@ pub fn rrt_model(
         if finetune {
             bail!("augmented views (aug_views) are for the frozen stage; the finetune stage augments in the loop");
         }
-        let aug = default_aug_cache(
+        let aug = aug_cache(
             &m,
             &sd.train_manifest,
             sd.masked,
