@@ -1,11 +1,10 @@
 #!/usr/bin/env bash
 # The bf16 accuracy check of issue #13: the same index, queries and
-# reranker searched with the RRT in fp32 and in bf16 (`--score logit`), each
-# ranking evaluated by `epirank eval`, and the fused ranking
-# (cos / 0.05 + w · logit, w from the reranker's sidecar, as `--score fused`
-# ranks) derived from the same logits and evaluated too; prints R@1 / mAP per
-# precision and score and the largest change of a logit. bf16 may be the
-# default only where R@1 and mAP move by at most 0.1 point.
+# reranker searched with the RRT in fp32 and in bf16, each with
+# `--score logit` and `--score fused` (cos / τ + w · logit, w from the
+# reranker's sidecar), each ranking evaluated by `epirank eval`; prints R@1 /
+# mAP per precision and score and the largest change of a reranking score.
+# bf16 may be the default only where R@1 and mAP move by at most 0.1 point.
 #
 #   bash benches/precision.sh INDEX MANIFEST RERANKER OUT [rerank_k] [threads]
 # e.g. (the default benchmark's test split and the shipped reranker):
@@ -22,33 +21,17 @@ rk=${5:-100}
 threads=${6:-2}
 B=target/release/epirank
 mkdir -p "$out"
-w=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['fusion_w'])" "$model.json")
 for p in fp32 bf16; do
-  r="$out/logit-$p.jsonl"
-  if [ ! -s "$r" ]; then
-    $B search --index "$index" --queries "$manifest" --k 999 --rerank-k "$rk" --rerank "$model" \
-      --score logit --precision "$p" --threads "$threads" --device cpu --out "$r.tmp" --force | tail -1
-    mv "$r.tmp" "$r"
-  fi
-  # The fused ranking of the same logits: the reranked top by the fused
-  # score (stable), then the rest in global order.
-  python3 - "$r" "$w" > "$out/fused-$p.jsonl" <<'PY'
-import json, sys
-w = float(sys.argv[2])
-for line in open(sys.argv[1]):
-    q = json.loads(line)
-    top = [h for h in q["ranked"] if h["rerank"] is not None]
-    rest = [h for h in q["ranked"] if h["rerank"] is None]
-    top.sort(key=lambda h: -h["global"])  # global order first, so ties keep it
-    top.sort(key=lambda h: -(h["global"] / 0.05 + w * h["rerank"]))
-    for h in top:
-        h["rerank"] = h["global"] / 0.05 + w * h["rerank"]
-    rest.sort(key=lambda h: -h["global"])
-    q["ranked"] = top + rest
-    print(json.dumps(q))
-PY
+  # Both rankings as `search` makes them: the RRT's logit alone, and the
+  # fused score (cos / τ + w · logit, w from the reranker's sidecar).
   for score in logit fused; do
-    $B eval --manifest "$manifest" --ranking "$out/$score-$p.jsonl" --out "$out/eval-$score-$p" --force > /dev/null
+    r="$out/$score-$p.jsonl"
+    if [ ! -s "$r" ]; then
+      $B search --index "$index" --queries "$manifest" --k 999 --rerank-k "$rk" --rerank "$model" \
+        --score "$score" --precision "$p" --threads "$threads" --device cpu --out "$r.tmp" --force | tail -1
+      mv "$r.tmp" "$r"
+    fi
+    $B eval --manifest "$manifest" --ranking "$r" --out "$out/eval-$score-$p" --force > /dev/null
   done
 done
 python3 - "$out" "$rk" <<'PY'

@@ -841,22 +841,12 @@ mod tests {
     use super::*;
     use crate::manifest::ManifestRecord;
     use epirank_geometry::Camera;
-    use nalgebra::{Matrix3, Point3, Vector3};
+    use nalgebra::{Matrix3, Point3};
 
     fn cam(az: f64) -> Camera {
-        let c = Point3::new(4.0 * az.cos(), 4.0 * az.sin(), 1.0);
-        let z = (-c.coords).normalize();
-        let x = z.cross(&Vector3::z()).normalize();
-        let y = z.cross(&x);
-        let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-        Camera::new(
-            Camera::intrinsics(250.0, 250.0, 111.5, 111.5),
-            r,
-            -(r * c.coords),
-            224,
-            224,
-        )
-        .unwrap()
+        let eye = Point3::new(4.0 * az.cos(), 4.0 * az.sin(), 1.0);
+        let k = Camera::intrinsics(250.0, 250.0, 111.5, 111.5);
+        Camera::looking_at(k, &eye, &Point3::origin(), 0.0, 224, 224).unwrap()
     }
 
     /// Guide agreement is 1 for the cameras' own F, below 1 for its

@@ -100,7 +100,38 @@ pub(crate) fn check_rotation(r: &Matrix3<f64>, field: &str) -> Result<()> {
     Ok(())
 }
 
+/// World-to-camera rotation (OpenCV axes: +x right, +y down, +z forward)
+/// of a camera at `eye` looking at `target` with world +z up, then rolled by
+/// `roll` radians about its optical axis. Looking straight along the world
+/// z axis, where "up" gives no horizon, the image x axis falls back to the
+/// world +x. Orthonormal by construction.
+pub fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>, roll: f64) -> Matrix3<f64> {
+    let z = (target - eye).normalize();
+    let x = z
+        .cross(&Vector3::z())
+        .try_normalize(1e-12)
+        .unwrap_or_else(Vector3::x);
+    let y = z.cross(&x);
+    let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
+    let (s, c) = roll.sin_cos();
+    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0) * r
+}
+
 impl Camera {
+    /// A camera at `eye` looking at `target` ([`look_at`]'s rotation, world
+    /// +z up, rolled by `roll` radians), validated like [`Camera::new`].
+    pub fn looking_at(
+        k: Matrix3<f64>,
+        eye: &Point3<f64>,
+        target: &Point3<f64>,
+        roll: f64,
+        width: u32,
+        height: u32,
+    ) -> Result<Self> {
+        let r = look_at(&eye.coords, &target.coords, roll);
+        Self::new(k, r, -(r * eye.coords), width, height)
+    }
+
     /// Builds a camera, validating every field (finite values, invertible
     /// upper-triangular `K`, proper rotation `R`, positive image size).
     pub fn new(

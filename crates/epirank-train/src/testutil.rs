@@ -3,7 +3,7 @@
 
 use epirank_geometry::Camera;
 use epirank_model::model::{ModelConfig, RetrievalModel};
-use nalgebra::{Matrix3, Point3, Vector3};
+use nalgebra::Point3;
 use tch::{Device, Kind, Tensor};
 
 use crate::cache::FeatureCache;
@@ -12,19 +12,9 @@ use crate::run::Task;
 
 /// A camera on a circle around the origin looking at it, 224² input.
 pub fn orbit(az: f64) -> Camera {
-    let c = Point3::new(4.0 * az.cos(), 4.0 * az.sin(), 1.0);
-    let z = (-c.coords).normalize();
-    let x = z.cross(&Vector3::z()).normalize();
-    let y = z.cross(&x);
-    let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-    Camera::new(
-        Camera::intrinsics(250.0, 250.0, 111.5, 111.5),
-        r,
-        -(r * c.coords),
-        224,
-        224,
-    )
-    .unwrap()
+    let eye = Point3::new(4.0 * az.cos(), 4.0 * az.sin(), 1.0);
+    let k = Camera::intrinsics(250.0, 250.0, 111.5, 111.5);
+    Camera::looking_at(k, &eye, &Point3::origin(), 0.0, 224, 224).unwrap()
 }
 
 /// 6 instances × 3 views of random 320-channel 7×7 maps; views of an

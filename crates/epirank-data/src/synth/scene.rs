@@ -9,8 +9,9 @@
 
 use std::f32::consts::{PI, TAU};
 
+use epirank_geometry::camera::look_at;
 use epirank_geometry::Camera;
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use rand::Rng;
 
 use super::mesh::{cuboid, cylinder, revolve, rot_z, sphere, Mesh, Vertex, REVOLVE_SEGMENTS, V3};
@@ -210,7 +211,7 @@ pub fn trajectory(
         let look = centre
             + Vector3::from_fn(|i, _| (phase * (i as f64 + 1.0) + look_phase[i]).sin())
                 * (LOOK_OFFSET * rho);
-        let r = look_at(eye, look, roll);
+        let r = look_at(&eye, &look, roll);
         let t = -(r * eye);
         max_dist = max_dist.max((eye - centre).norm() as f32);
         // A look-at rotation is orthonormal by construction.
@@ -219,20 +220,6 @@ pub fn trajectory(
         }
     }
     (cams, max_dist)
-}
-
-/// World-to-camera rotation (OpenCV axes) of a camera at `eye` looking at
-/// `target` with world +z up, then rolled by `roll` radians about its axis.
-pub fn look_at(eye: Vector3<f64>, target: Vector3<f64>, roll: f64) -> Matrix3<f64> {
-    let z = (target - eye).normalize();
-    let x = z
-        .cross(&Vector3::z())
-        .try_normalize(1e-12)
-        .unwrap_or_else(Vector3::x);
-    let y = z.cross(&x);
-    let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-    let (s, c) = roll.sin_cos();
-    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0) * r
 }
 
 /// A muted random colour (ground, backdrop, clutter).

@@ -8,19 +8,9 @@
 #![allow(dead_code)]
 
 use epirank_geometry::Camera;
-use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector3};
+use nalgebra::{Matrix3, Point2, Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-/// World-to-camera rotation (OpenCV axes) of a camera at `centre` looking at
-/// `target` with world +z up, then rolled by `roll` about its optical axis.
-pub fn look_at(centre: &Point3<f64>, target: &Point3<f64>, roll: f64) -> Matrix3<f64> {
-    let z = (target - centre).normalize();
-    let x = z.cross(&Vector3::z()).normalize();
-    let y = z.cross(&x);
-    let r = Matrix3::from_rows(&[x.transpose(), y.transpose(), z.transpose()]);
-    Rotation3::from_axis_angle(&Vector3::z_axis(), roll).into_inner() * r
-}
 
 /// A camera on a sphere of `radius` about the origin at the given azimuth
 /// and elevation (radians), aimed at `target`.
@@ -40,9 +30,7 @@ pub fn orbit_camera(
         radius * elevation.cos() * azimuth.sin(),
         radius * elevation.sin(),
     );
-    let r = look_at(&c, &target, roll);
-    let t = -(r * c.coords);
-    Camera::new(k, r, t, width, height).expect("valid synthetic camera")
+    Camera::looking_at(k, &c, &target, roll, width, height).expect("valid synthetic camera")
 }
 
 /// The reference scene: 80° apart in azimuth, different elevations, rolls,

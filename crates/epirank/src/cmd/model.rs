@@ -131,11 +131,15 @@ pub fn run(args: ModelArgs) -> Result<()> {
             let info = epirank_train::shipped::export_reranker(&run, &out, provenance)?;
             let bytes = std::fs::metadata(&out)?.len();
             emit(&format!(
-                "wrote {} ({:.1} MB; fusion w {} chosen on validation, epoch {})\n",
+                "wrote {} ({:.1} MB; fusion w {} chosen on validation at epoch {} of the run)\n",
                 out.display(),
                 bytes as f64 / 1e6,
                 info.fusion_w,
+                // The sidecar keeps the 0-based index of log.jsonl; the
+                // training log printed this epoch as one more.
                 info.provenance["selected_epoch"]
+                    .as_u64()
+                    .map_or_else(|| "?".into(), |e| (e + 1).to_string())
             ));
             Ok(())
         }
