@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The bf16 accuracy check of issue #13: the same index, queries and
-# reranker searched with the RRT in fp32 and in bf16, each with
-# `--score logit` and `--score fused` (cos / τ + w · logit, w from the
-# reranker's sidecar), each ranking evaluated by `epirank eval`; prints R@1 /
-# mAP per precision and score and the largest change of a reranking score.
+# reranker searched with the RRT in fp32 and in bf16, once per precision
+# with `--score fused` (cos / τ + w · logit, w from the reranker's sidecar);
+# the pure RRT ranking is the same search's top reordered by its `logit`
+# field. Each ranking is evaluated by `epirank eval`; prints R@1 / mAP per
+# precision and score and the largest change of a reranking score.
 # bf16 may be the default only where R@1 and mAP move by at most 0.1 point.
 #
 #   bash benches/precision.sh INDEX MANIFEST RERANKER OUT [rerank_k] [threads]
@@ -22,16 +23,32 @@ threads=${6:-2}
 B=target/release/epirank
 mkdir -p "$out"
 for p in fp32 bf16; do
-  # Both rankings as `search` makes them: the RRT's logit alone, and the
-  # fused score (cos / τ + w · logit, w from the reranker's sidecar).
+  # One search per precision: its `rerank` is the fused score, its `logit`
+  # the RRT's raw logit of the same pairs.
+  r="$out/fused-$p.jsonl"
+  if [ ! -s "$r" ]; then
+    $B search --index "$index" --queries "$manifest" --k 999 --rerank-k "$rk" --rerank "$model" \
+      --score fused --precision "$p" --threads "$threads" --device cpu --out "$r.tmp" --force | tail -1
+    mv "$r.tmp" "$r"
+  fi
+  # The pure RRT ranking: the reranked top by logit (equal logits in global
+  # order, as `search --score logit` orders them), the rest as it was.
+  python3 - "$r" "$out/logit-$p.jsonl" <<'PY'
+import json, sys
+with open(sys.argv[1]) as f, open(sys.argv[2] + ".tmp", "w") as g:
+    for line in f:
+        q = json.loads(line)
+        hits = q["ranked"]
+        m = sum(h["logit"] is not None for h in hits)
+        top = sorted(hits[:m], key=lambda h: -h["global"])
+        top.sort(key=lambda h: -h["logit"])
+        q["ranked"] = [dict(h, rerank=h["logit"]) for h in top] + hits[m:]
+        g.write(json.dumps(q) + "\n")
+import os
+os.replace(sys.argv[2] + ".tmp", sys.argv[2])
+PY
   for score in logit fused; do
-    r="$out/$score-$p.jsonl"
-    if [ ! -s "$r" ]; then
-      $B search --index "$index" --queries "$manifest" --k 999 --rerank-k "$rk" --rerank "$model" \
-        --score "$score" --precision "$p" --threads "$threads" --device cpu --out "$r.tmp" --force | tail -1
-      mv "$r.tmp" "$r"
-    fi
-    $B eval --manifest "$manifest" --ranking "$r" --out "$out/eval-$score-$p" --force > /dev/null
+    $B eval --manifest "$manifest" --ranking "$out/$score-$p.jsonl" --out "$out/eval-$score-$p" --force > /dev/null
   done
 done
 python3 - "$out" "$rk" <<'PY'

@@ -142,8 +142,13 @@ pub struct Hit {
     pub index: usize,
     /// Cosine similarity of the global descriptors.
     pub global: f32,
-    /// The reranker's score, for the candidates it rescored.
+    /// The reranker's score, for the candidates it rescored: the RRT's
+    /// logit, or the fused `cos / τ + w · logit` under `Score::Fused`.
     pub rerank: Option<f32>,
+    /// The RRT's raw match logit, for the candidates it rescored (equal to
+    /// `rerank` under `Score::Logit`), so one fused search also yields the
+    /// pure RRT ranking.
+    pub logit: Option<f32>,
 }
 
 /// Queries per pass over the index: each pass streams the packed index
@@ -248,6 +253,7 @@ pub fn search(
                     index: j as usize,
                     global: g,
                     rerank: None,
+                    logit: None,
                 })
                 .collect();
             if let (Some(rr), Some(local)) = (reranker, local) {
@@ -264,6 +270,7 @@ pub fn search(
                         }
                     };
                     h.rerank = Some(v as f32);
+                    h.logit = Some(logit);
                 }
                 // Stable: equal scores keep their global order.
                 hits[..m].sort_by(|a, b| {

@@ -179,6 +179,50 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
         first[4]["rerank"].is_number() && first[5]["rerank"].is_null(),
         "{first}"
     );
+    // Under --score logit the raw logit is the score; under --score fused
+    // it is the same logit, and the score is cos / 0.05 + w · logit.
+    let by_path = |q: &Value| -> std::collections::BTreeMap<String, Value> {
+        q["ranked"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|h| (h["path"].to_string(), h.clone()))
+            .collect()
+    };
+    for q in lines(&res) {
+        for h in q["ranked"].as_array().unwrap() {
+            assert_eq!(h["logit"], h["rerank"], "{h}");
+        }
+    }
+    let fused = d.join("fused.jsonl");
+    let mut af: Vec<&str> = args.to_vec();
+    let at = af.len() - 1;
+    af[at] = s(&fused);
+    af[at - 2] = "fused";
+    af.extend(["--fusion-w", "0.5", "--precision", "fp32"]);
+    ok(&af);
+    for (a, b) in lines(&res).iter().zip(lines(&fused)) {
+        assert_eq!(a["query"], b["query"]);
+        let (pa, pb) = (by_path(a), by_path(&b));
+        assert_eq!(pa.keys().collect::<Vec<_>>(), pb.keys().collect::<Vec<_>>());
+        let mut reranked = 0;
+        for (k, hb) in &pb {
+            assert_eq!(hb["logit"], pa[k]["logit"], "{k}");
+            assert_eq!(hb["global"], pa[k]["global"], "{k}");
+            if let Some(l) = hb["logit"].as_f64() {
+                reranked += 1;
+                let want = hb["global"].as_f64().unwrap() / 0.05 + 0.5 * l;
+                let got = hb["rerank"].as_f64().unwrap();
+                assert!(
+                    (got - want).abs() < 1e-4 * want.abs().max(1.0),
+                    "{k}: {got} vs {want}"
+                );
+            } else {
+                assert!(hb["rerank"].is_null(), "{hb}");
+            }
+        }
+        assert_eq!(reranked, 5, "{b}");
+    }
     // The same in bf16: the same five candidates reranked, each logit
     // within bf16's rounding of fp32's; an unknown precision is refused.
     let res16 = d.join("rerank-bf16.jsonl");

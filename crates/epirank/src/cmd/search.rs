@@ -2,8 +2,11 @@
 //! by the RRT, through `epirank_search::search`.
 //!
 //! Results are JSONL, one line per query:
-//! `{"query": path, "ranked": [{"path": …, "global": cos, "rerank": score | null}, …]}`,
-//! paths as in the index's manifest (`epirank eval --ranking` reads it).
+//! `{"query": path, "ranked": [{"path": …, "global": cos, "rerank": score | null,
+//! "logit": RRT logit | null}, …]}`, paths as in the index's manifest
+//! (`epirank eval --ranking` reads it). `rerank` is the score the reranked
+//! top is ordered by (the logit, or the fused `cos / τ + w · logit`);
+//! `logit` is the RRT's raw logit either way.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -266,7 +269,7 @@ pub fn run(a: SearchArgs) -> Result<()> {
         let ranked: Vec<_> = hits
             .iter()
             .map(|h| {
-                json!({"path": index.records[h.index].path, "global": h.global, "rerank": h.rerank})
+                json!({"path": index.records[h.index].path, "global": h.global, "rerank": h.rerank, "logit": h.logit})
             })
             .collect();
         text += &serde_json::to_string(&json!({"query": q.name, "ranked": ranked}))?;
