@@ -9,7 +9,6 @@
 
 use std::f32::consts::{PI, TAU};
 
-use epirank_geometry::camera::look_at;
 use epirank_geometry::Camera;
 use nalgebra::Vector3;
 use rand::Rng;
@@ -211,11 +210,9 @@ pub fn trajectory(
         let look = centre
             + Vector3::from_fn(|i, _| (phase * (i as f64 + 1.0) + look_phase[i]).sin())
                 * (LOOK_OFFSET * rho);
-        let r = look_at(&eye, &look, roll);
-        let t = -(r * eye);
         max_dist = max_dist.max((eye - centre).norm() as f32);
         // A look-at rotation is orthonormal by construction.
-        if let Ok(cam) = Camera::new(k, r, t, width, height) {
+        if let Ok(cam) = Camera::looking_at(k, &eye.into(), &look.into(), roll, width, height) {
             cams.push(cam);
         }
     }
