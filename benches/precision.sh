@@ -34,7 +34,7 @@ for p in fp32 bf16; do
   # The pure RRT ranking: the reranked top by logit (equal logits in global
   # order, as `search --score logit` orders them), the rest as it was.
   python3 - "$r" "$out/logit-$p.jsonl" <<'PY'
-import json, sys
+import json, os, sys
 with open(sys.argv[1]) as f, open(sys.argv[2] + ".tmp", "w") as g:
     for line in f:
         q = json.loads(line)
@@ -44,7 +44,6 @@ with open(sys.argv[1]) as f, open(sys.argv[2] + ".tmp", "w") as g:
         top.sort(key=lambda h: -h["logit"])
         q["ranked"] = [dict(h, rerank=h["logit"]) for h in top] + hits[m:]
         g.write(json.dumps(q) + "\n")
-import os
 os.replace(sys.argv[2] + ".tmp", sys.argv[2])
 PY
   for score in logit fused; do
