@@ -211,6 +211,45 @@ fn train_resume_and_table1() {
         "a finished table re-trained:\n{again}"
     );
     assert_eq!(json(&t1.join("summary.json"))["rows"], summary["rows"]);
+
+    // --first-seed runs a later seed's groups on their own (here one cheap
+    // row), beside seed 0's, which it leaves as they are.
+    let seed0 = std::fs::read(t1.join("full/seed-0/global-trained/metrics.json")).unwrap();
+    let later = ok_owned(&on(
+        &["experiment", "table1"],
+        &t1,
+        &[
+            "--seeds",
+            "1",
+            "--first-seed",
+            "1",
+            "--rrt-epochs",
+            "5",
+            "--settings",
+            "full",
+            "--methods",
+            "global-pretrained,global-trained",
+        ],
+    ));
+    assert!(later.contains("seed 1"), "{later}");
+    let s1 = json(&t1.join("summary.json"));
+    assert_eq!(s1["seed_list"], Value::from(vec![1u64]), "{s1}");
+    let rows1 = s1["rows"].as_array().unwrap();
+    assert_eq!(rows1.len(), 2, "{s1}");
+    for r in rows1 {
+        assert_eq!(r["seed"], 1, "{r}");
+        let m = r["method"].as_str().unwrap();
+        assert_eq!(
+            &json(&t1.join("full/seed-1").join(m).join("metrics.json")),
+            r
+        );
+    }
+    let t = std::fs::read_to_string(t1.join("table1.md")).unwrap();
+    assert!(t.contains("One seed (seed 1; no spread)"), "{t}");
+    assert_eq!(
+        std::fs::read(t1.join("full/seed-0/global-trained/metrics.json")).unwrap(),
+        seed0
+    );
 }
 
 #[test]

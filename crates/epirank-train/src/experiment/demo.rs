@@ -167,7 +167,7 @@ pub fn demo(cfg: &DemoConfig) -> Result<String> {
     }
     let summary = json!({ "rows": rows, "preset": preset.name });
     write_json(&out.join("summary.json"), &summary)?;
-    let t = table1_markdown(&rows, &["full"], 1);
+    let t = table1_markdown(&rows, &["full"], &[cfg.seed]);
     write_atomic(&out.join("table.md"), t.as_bytes())?;
     Ok(t)
 }

@@ -37,8 +37,11 @@ pub struct Table1Config {
     pub data: PathBuf,
     /// Output folder (resumable row by row).
     pub out: PathBuf,
-    /// Seeds 0..N.
+    /// How many seeds: `first_seed..first_seed + seeds`.
     pub seeds: u64,
+    /// The first seed (0 unless a later seed's groups are run on their own,
+    /// e.g. to add a row to groups whose earlier seeds' checkpoints are gone).
+    pub first_seed: u64,
     pub preset: PresetName,
     pub settings: Vec<Setting>,
     /// Rows to run (empty: all).
@@ -68,6 +71,14 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     if a.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
+    let Some(end) = a.first_seed.checked_add(a.seeds) else {
+        bail!(
+            "--first-seed {} with --seeds {} runs past the largest seed",
+            a.first_seed,
+            a.seeds
+        );
+    };
+    let seeds: Vec<u64> = (a.first_seed..end).collect();
     let methods: Vec<Method> = if a.methods.is_empty() {
         Method::RUN_ORDER.to_vec()
     } else {
@@ -129,7 +140,7 @@ pub fn table1(a: &Table1Config) -> Result<String> {
         let mut groups = Groups::default();
         // Rows outer, seeds inner: see `Method::RUN_ORDER`.
         for &m in &methods {
-            for seed in 0..a.seeds {
+            for &seed in &seeds {
                 let group = a.out.join(sd.setting).join(format!("seed-{seed}"));
                 rows.push(run_row(&mut groups, &sd, &preset, m, seed, &group)?);
             }
@@ -140,10 +151,11 @@ pub fn table1(a: &Table1Config) -> Result<String> {
         "preset": preset.name,
         "data": a.data,
         "seeds": a.seeds,
+        "seed_list": seeds,
         "invocation_s": t0.elapsed().as_secs_f64(),
     });
     write_json(&a.out.join("summary.json"), &summary)?;
-    let t = table1_markdown(&rows, &settings, a.seeds as usize);
+    let t = table1_markdown(&rows, &settings, &seeds);
     write_atomic(&a.out.join("table1.md"), t.as_bytes())?;
     Ok(t)
 }
@@ -206,8 +218,9 @@ fn fmt_cell(rows: &[&Value], key: &str, digits: usize) -> String {
 }
 
 /// `table1.md`: one line per method, R@1/R@10/R@50/mAP per setting (mean ±
-/// std over seeds), attention on epipolar cells vs chance, wall time.
-pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> String {
+/// std over `seeds`, which the note under it names unless they are 0..N),
+/// attention on epipolar cells vs chance, wall time.
+pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: &[u64]) -> String {
     let mut s = String::new();
     s += "| Method |";
     for st in settings {
@@ -270,10 +283,22 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: usize) -> Strin
         let wall: f64 = mine.iter().filter_map(|r| r["wall_s"].as_f64()).sum();
         s += &format!(" {wall:.0} |\n");
     }
-    s += &if seeds == 1 {
-        "\nOne seed (no spread); metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings.\n".to_string()
+    let from_zero = seeds.iter().copied().eq(0..seeds.len() as u64);
+    let list = seeds
+        .iter()
+        .map(|s| s.to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
+    s += &match (seeds.len(), from_zero) {
+        (1, true) => "\nOne seed (no spread)".to_string(),
+        (1, false) => format!("\nOne seed (seed {list}; no spread)"),
+        (n, true) => format!("\nMean ± sample std over {n} seeds"),
+        (n, false) => format!("\nMean ± sample std over {n} seeds ({list})"),
+    };
+    s += if seeds.len() == 1 {
+        "; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings.\n"
     } else {
-        format!("\nMean ± sample std over {seeds} seeds; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings and seeds.\n")
+        "; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings and seeds.\n"
     };
     s
 }
@@ -322,7 +347,10 @@ mod tests {
             r("global-trained", "masked", 0, 70.0),
             r("global-trained", "masked", 1, 70.0),
         ];
-        let t = table1_markdown(&rows, &["full", "masked"], 2);
+        let t = table1_markdown(&rows, &["full", "masked"], &[0, 1]);
+        assert!(t.contains("over 2 seeds;"), "{t}");
+        let later = table1_markdown(&rows, &["full", "masked"], &[1, 2]);
+        assert!(later.contains("over 2 seeds (1, 2);"), "{later}");
         let line = t.lines().find(|l| l.contains("trained, global")).unwrap();
         assert!(line.contains("81.00 ± 1.41"), "{line}");
         assert!(line.contains("70.00 ± 0.00"), "{line}");
@@ -332,7 +360,8 @@ mod tests {
         let mut x = r("rrt-fused-shipped", "full", 0, 90.0);
         x["label"] = json!("Shipped reranker");
         more.insert(0, x);
-        let t = table1_markdown(&more, &["full", "masked"], 1);
+        let t = table1_markdown(&more, &["full", "masked"], &[0]);
+        assert!(t.contains("One seed (no spread);"), "{t}");
         let last = t.lines().rfind(|l| l.starts_with("| ")).unwrap();
         assert!(last.starts_with("| Shipped reranker | 90.00"), "{t}");
     }

@@ -54,9 +54,14 @@ pub struct Table1Args {
     /// Output folder (resumable row by row).
     #[arg(long, default_value = "runs/table1")]
     pub out: PathBuf,
-    /// Seeds 0..N.
+    /// How many seeds: seeds 0..N, or --first-seed K..K+N.
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
+    /// The first seed. With --seeds 2 --first-seed 1, only the seed-1 and seed-2 groups run
+    /// (and the table's mean is over those two); a group already in --out is read back either
+    /// way.
+    #[arg(long, default_value_t = 0)]
+    pub first_seed: u64,
     #[arg(long, value_enum, default_value_t = PresetName::Cpu)]
     pub preset: PresetName,
     /// Settings to run.
@@ -133,6 +138,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 data: a.data,
                 out: a.out.clone(),
                 seeds: a.seeds,
+                first_seed: a.first_seed,
                 preset: a.preset,
                 settings: a.settings,
                 methods: a.methods,
