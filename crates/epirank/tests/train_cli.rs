@@ -212,8 +212,8 @@ fn train_resume_and_table1() {
     );
     assert_eq!(json(&t1.join("summary.json"))["rows"], summary["rows"]);
 
-    // --first-seed runs a later seed's groups on their own (here one cheap
-    // row), beside seed 0's, which it leaves as they are.
+    // --first-seed runs a later seed's groups on their own (here the two
+    // cheap global rows), beside seed 0's, which it leaves as they are.
     let seed0 = std::fs::read(t1.join("full/seed-0/global-trained/metrics.json")).unwrap();
     let later = ok_owned(&on(
         &["experiment", "table1"],

@@ -295,11 +295,10 @@ pub fn table1_markdown(rows: &[Value], settings: &[&str], seeds: &[u64]) -> Stri
         (n, true) => format!("\nMean ± sample std over {n} seeds"),
         (n, false) => format!("\nMean ± sample std over {n} seeds ({list})"),
     };
-    s += if seeds.len() == 1 {
-        "; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings.\n"
-    } else {
-        "; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings and seeds.\n"
-    };
+    let over = if seeds.len() == 1 { "" } else { " and seeds" };
+    s += &format!(
+        "; metrics and attention shares in percent; wall s is the row's training and evaluation time summed over settings{over}.\n"
+    );
     s
 }
 
