@@ -20,15 +20,12 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use epirank_model::model::RetrievalModel;
-use epirank_train::augment::{backbone_fingerprint, lite0_fingerprint};
-use epirank_train::evaluate::{rescore, Score};
+use epirank_train::evaluate::{rescore, Score, FUSION_WEIGHTS};
 use epirank_train::experiment::{FrozenBackbone, Globals, PresetName, SettingData, KS};
 use tch::Device;
 
-/// `w` of the sweep: `FUSION_WEIGHTS` and three finer steps near 0.
-const WEIGHTS: [f64; 11] = [
-    0.0, 0.015625, 0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0,
-];
+/// Steps below `FUSION_WEIGHTS`' smallest non-zero weight, added to it.
+const FINER: [f64; 3] = [1.0 / 64.0, 1.0 / 32.0, 1.0 / 16.0];
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -43,11 +40,7 @@ fn main() -> Result<()> {
     };
     let preset = PresetName::Cpu.preset();
     let gm = RetrievalModel::load(gpath, Device::Cpu)?;
-    let fingerprint = backbone_fingerprint(&gm)?;
-    let through = (fingerprint != lite0_fingerprint()?).then(|| FrozenBackbone {
-        checkpoint: gpath.clone(),
-        fingerprint,
-    });
+    let through = FrozenBackbone::of(&gm, gpath)?;
     let sd = SettingData::load_through(
         data,
         cache,
@@ -71,9 +64,11 @@ fn main() -> Result<()> {
     let test = rescore(&m, &sd.test, &g.test, preset.k, None, false, 0)?;
     println!("| score | val R@1 | val mAP | test R@1 | test mAP |");
     println!("|---|---|---|---|---|");
-    let scores = WEIGHTS
-        .iter()
-        .map(|&w| (format!("fused, w {w}"), Score::Fused { w }))
+    let mut weights: Vec<f64> = FUSION_WEIGHTS.iter().chain(&FINER).copied().collect();
+    weights.sort_by(f64::total_cmp);
+    let scores = weights
+        .into_iter()
+        .map(|w| (format!("fused, w {w}"), Score::Fused { w }))
         .chain([("logit".to_string(), Score::Logit)]);
     for (name, score) in scores {
         let v = val.metrics(&sd.val.labels, &KS, score)?;

@@ -61,6 +61,24 @@ pub struct FrozenBackbone {
     pub fingerprint: String,
 }
 
+impl FrozenBackbone {
+    /// The backbone of the global model `model`, loaded from `checkpoint`,
+    /// when it was finetuned (lever d): an RRT on that model takes its
+    /// frozen maps through it. `None` for the ImageNet Lite0.
+    pub fn of(
+        model: &epirank_model::model::RetrievalModel,
+        checkpoint: &Path,
+    ) -> Result<Option<Self>> {
+        let fingerprint = crate::augment::backbone_fingerprint(model)?;
+        Ok(
+            (fingerprint != crate::augment::lite0_fingerprint()?).then(|| Self {
+                checkpoint: checkpoint.to_path_buf(),
+                fingerprint,
+            }),
+        )
+    }
+}
+
 /// The cache of a split: named by the manifest's hash, the setting,
 /// (other than the default 224 px) the input size, and (other than the
 /// ImageNet Lite0) the backbone's fingerprint.

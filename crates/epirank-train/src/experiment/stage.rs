@@ -14,7 +14,7 @@ use super::{
     global_backbone_model, global_model, rrt_model, FrozenBackbone, Globals, PresetName,
     SettingData, KS,
 };
-use crate::augment::{backbone_fingerprint, lite0_fingerprint};
+use crate::augment::backbone_fingerprint;
 use crate::cache::{backbone_cache, finetuned_test_cache, FeatureCache};
 use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::global::{global_descriptors, GlobalConfig};
@@ -192,11 +192,7 @@ pub fn train_rerank(
     let size = gm.config.image_size;
     // A global model whose backbone was finetuned (lever d) gives the RRT
     // its frozen maps through that backbone.
-    let fingerprint = backbone_fingerprint(&gm)?;
-    let through = (fingerprint != lite0_fingerprint()?).then(|| FrozenBackbone {
-        checkpoint: gpath.clone(),
-        fingerprint,
-    });
+    let through = FrozenBackbone::of(&gm, &gpath)?;
     let sd = SettingData::load_through(
         &r.data,
         &r.cache_dir,
