@@ -3,6 +3,7 @@
 //! Geometry", CVPR 2023). Each subcommand is a thin wrapper over a library
 //! function; see `epirank --help`.
 
+mod alloc;
 mod cmd;
 mod device;
 
@@ -50,6 +51,7 @@ enum Command {
 }
 
 fn main() {
+    alloc::tune();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Geometry(args) => cmd::geometry::run(args),
