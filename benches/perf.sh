@@ -23,6 +23,10 @@
 # installs faiss-cpu into .venv when missing (knn).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Both sides on glibc's default allocator, so that the ratios compare the
+# kernels: epirank's heap setting (crates/epirank/src/alloc.rs) has its own
+# measurement, benches/alloc.sh.
+export EPIRANK_MALLOC=glibc
 what=${1:-all}
 reps=${2:-3}
 threads=${3:-2}

@@ -7,6 +7,10 @@
 # Needs `bash scripts/setup.sh` and `cargo build --release -p epirank`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Both sides on glibc's default allocator, so that the ratios compare the
+# kernels: epirank's heap setting (crates/epirank/src/alloc.rs) has its own
+# measurement, benches/alloc.sh.
+export EPIRANK_MALLOC=glibc
 batch=${1:-16}
 threads=${2:-2}
 precision=${3:-fp32}
