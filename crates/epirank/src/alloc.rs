@@ -16,61 +16,42 @@
 //! `EPIRANK_MALLOC=glibc` keeps glibc's defaults, and so does any
 //! `glibc.malloc.*` setting in `GLIBC_TUNABLES` (the user's choice wins).
 
-/// What [`tune`] did.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Allocator {
-    /// Heap only: `M_MMAP_MAX` 0, `M_TRIM_THRESHOLD` at its maximum.
-    Heap,
-    /// glibc's defaults, kept on request (`EPIRANK_MALLOC=glibc`, or
-    /// `GLIBC_TUNABLES` naming a malloc tunable).
-    Defaults,
-    /// Not glibc: nothing to set.
-    #[allow(dead_code)] // constructed on non-glibc targets only
-    Unsupported,
+/// Whether the environment asks to keep glibc's defaults.
+fn keeps_defaults(epirank_malloc: Option<&str>, glibc_tunables: Option<&str>) -> bool {
+    epirank_malloc.is_some_and(|v| v.eq_ignore_ascii_case("glibc"))
+        || glibc_tunables.is_some_and(|t| t.contains("glibc.malloc."))
 }
 
-/// Which setting the environment asks for.
-fn requested(epirank_malloc: Option<&str>, glibc_tunables: Option<&str>) -> Allocator {
-    let kept = epirank_malloc.is_some_and(|v| v.eq_ignore_ascii_case("glibc"))
-        || glibc_tunables.is_some_and(|t| t.contains("glibc.malloc."));
-    if kept {
-        Allocator::Defaults
-    } else {
-        Allocator::Heap
-    }
-}
-
-/// Sets the allocator up for libtorch; call first thing in `main`, before
-/// any thread starts.
-pub fn tune() -> Allocator {
-    let choice = requested(
+/// Sets the allocator up for libtorch, unless the environment keeps glibc's
+/// defaults; call first thing in `main`, before any thread starts.
+/// (`scripts/test.sh` gives the test binaries the same setting through
+/// `GLIBC_TUNABLES`.)
+pub fn tune() {
+    let keep = keeps_defaults(
         std::env::var("EPIRANK_MALLOC").ok().as_deref(),
         std::env::var("GLIBC_TUNABLES").ok().as_deref(),
     );
-    if choice == Allocator::Heap {
-        return apply();
+    if !keep {
+        apply();
     }
-    choice
 }
 
+/// Heap only: `M_MMAP_MAX` 0, `M_TRIM_THRESHOLD` at its maximum; whether
+/// glibc took both.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn apply() -> Allocator {
+fn apply() -> bool {
     // SAFETY: mallopt only changes glibc's allocation policy; it is called
     // before other threads exist, and both values are in range.
-    let ok = unsafe {
+    unsafe {
         libc::mallopt(libc::M_MMAP_MAX, 0) == 1
             && libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX) == 1
-    };
-    if ok {
-        Allocator::Heap
-    } else {
-        Allocator::Defaults
     }
 }
 
+/// Not glibc: nothing to set.
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn apply() -> Allocator {
-    Allocator::Unsupported
+fn apply() -> bool {
+    false
 }
 
 #[cfg(test)]
@@ -79,17 +60,14 @@ mod tests {
 
     #[test]
     fn the_environment_can_keep_glibcs_defaults() {
-        assert_eq!(requested(None, None), Allocator::Heap);
-        assert_eq!(requested(Some("glibc"), None), Allocator::Defaults);
-        assert_eq!(requested(Some("heap"), None), Allocator::Heap);
-        assert_eq!(
-            requested(None, Some("glibc.malloc.hugetlb=1")),
-            Allocator::Defaults
-        );
-        assert_eq!(
-            requested(None, Some("glibc.rtld.optional_static_tls=4096")),
-            Allocator::Heap
-        );
+        assert!(!keeps_defaults(None, None));
+        assert!(keeps_defaults(Some("glibc"), None));
+        assert!(!keeps_defaults(Some("heap"), None));
+        assert!(keeps_defaults(None, Some("glibc.malloc.hugetlb=1")));
+        assert!(!keeps_defaults(
+            None,
+            Some("glibc.rtld.optional_static_tls=4096")
+        ));
     }
 
     /// After `apply`, a 16 MiB buffer — which glibc's defaults would mmap
@@ -101,7 +79,7 @@ mod tests {
     #[test]
     fn large_buffers_come_from_the_heap_and_stay_there() {
         const SIZE: usize = 16 << 20;
-        assert_eq!(apply(), Allocator::Heap);
+        assert!(apply(), "mallopt refused the heap setting");
         let mmapped = || unsafe { libc::mallinfo2() }.hblks;
         let before = mmapped();
         let buf = vec![1u8; SIZE];
