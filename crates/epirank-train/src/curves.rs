@@ -200,8 +200,47 @@ pub struct ScalingPoint {
     pub test: [f64; 3],
 }
 
-/// Reads the scaling point of the finished RRT run folder `run`.
+/// Reads the scaling point of `run`: a finished `train rerank` run folder,
+/// or a seed folder of `experiment table1` (`…/full/seed-0`, holding the
+/// `rrt-frozen` row with its run and the `rrt-fused` row), whose test
+/// numbers are those rows' `metrics.json`.
 pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
+    use anyhow::Context;
+    let rrt_run = run.join("rrt-frozen").join("run");
+    if !rrt_run.join("config.json").is_file() {
+        return read_scaling_run(run, None);
+    }
+    let metrics = |row: &str| -> Result<Value> {
+        let p = run.join(row).join("metrics.json");
+        let t = std::fs::read_to_string(&p).with_context(|| {
+            format!(
+                "reading {} (is {} a finished `experiment table1` seed folder with the {row} row?)",
+                p.display(),
+                run.display()
+            )
+        })?;
+        serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", p.display()))
+    };
+    let (pure, fused) = (metrics("rrt-frozen")?, metrics("rrt-fused")?);
+    let num = |v: &Value, what: &str| -> Result<f64> {
+        v.as_f64()
+            .with_context(|| format!("{}: no number at {what}", run.display()))
+    };
+    let test = [
+        num(&pure["global"]["R@1"], "rrt-frozen/metrics.json global.R@1")?,
+        num(&pure["R@1"], "rrt-frozen/metrics.json R@1")?,
+        num(&fused["R@1"], "rrt-fused/metrics.json R@1")?,
+    ];
+    // rrt-fused is selected from the rrt-frozen run (its fused best), so
+    // that run's state names the fused row's epoch too.
+    let mut p = read_scaling_run(&rrt_run, Some(test))?;
+    p.run = run.to_path_buf();
+    Ok(p)
+}
+
+/// The scaling point of the `train rerank` folder `run`; `test` (global,
+/// RRT, fused R@1) replaces its own `metrics.json`.
+fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<ScalingPoint> {
     use anyhow::Context;
     let read = |name: &str| -> Result<Value> {
         let p = run.join(name);
@@ -214,11 +253,12 @@ pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
         })?;
         serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", p.display()))
     };
-    let (config, metrics, state) = (
-        read("config.json")?,
-        read("metrics.json")?,
-        read("state.json")?,
-    );
+    let config = read("config.json")?;
+    let metrics = match test {
+        Some(_) => Value::Null,
+        None => read("metrics.json")?,
+    };
+    let state = read("state.json")?;
     let num = |v: &Value, what: &str| -> Result<f64> {
         v.as_f64()
             .with_context(|| format!("{}: no number at {what}", run.display()))
@@ -262,11 +302,14 @@ pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
             at(&state["best"], "val_R@1")?,
             at(fused_sel, "val_fused_R@1")?,
         ],
-        test: [
-            num(&metrics["global"]["R@1"], "metrics.json global.R@1")?,
-            num(&metrics["R@1"], "metrics.json R@1")?,
-            num(&metrics["fused"]["R@1"], "metrics.json fused.R@1")?,
-        ],
+        test: match test {
+            Some(t) => t,
+            None => [
+                num(&metrics["global"]["R@1"], "metrics.json global.R@1")?,
+                num(&metrics["R@1"], "metrics.json R@1")?,
+                num(&metrics["fused"]["R@1"], "metrics.json fused.R@1")?,
+            ],
+        },
     })
 }
 
@@ -330,6 +373,14 @@ where
     let mut counts: Vec<usize> = points.iter().map(|p| p.instances).collect();
     counts.sort();
     counts.dedup();
+    // …but not the powers of ten, which the axis labels already.
+    counts.retain(|&n| {
+        let mut k = n;
+        while k >= 10 && k % 10 == 0 {
+            k /= 10;
+        }
+        k != 1
+    });
     chart
         .draw_series(counts.iter().map(|&n| {
             Text::new(
@@ -473,5 +524,26 @@ mod tests {
         // A folder that is not a finished run says which file is missing.
         let e = format!("{:#}", scaling_point(d.path()).unwrap_err());
         assert!(e.contains("config.json"), "{e}");
+
+        // An `experiment table1` seed folder: the rrt-frozen row's run gives
+        // the validation numbers, the rows' metrics.json the test ones.
+        let seed = d.path().join("seed-0");
+        let inner = seed.join("rrt-frozen").join("run");
+        std::fs::create_dir_all(&inner).unwrap();
+        for f in ["config.json", "state.json", "log.jsonl"] {
+            std::fs::copy(run.join(f), inner.join(f)).unwrap();
+        }
+        let row = |name: &str, v: Value| {
+            std::fs::create_dir_all(seed.join(name)).unwrap();
+            std::fs::write(seed.join(name).join("metrics.json"), v.to_string()).unwrap();
+        };
+        row("rrt-frozen", json!({"R@1": 52.0, "global": {"R@1": 69.0}}));
+        let e = format!("{:#}", scaling_point(&seed).unwrap_err());
+        assert!(e.contains("rrt-fused"), "{e}");
+        row("rrt-fused", json!({"R@1": 73.0, "global": {"R@1": 69.0}}));
+        let s = scaling_point(&seed).unwrap();
+        assert_eq!((s.instances, s.run.as_path()), (3, seed.as_path()));
+        assert_eq!(s.val, [60.0, 41.0, 62.0]);
+        assert_eq!(s.test, [69.0, 52.0, 73.0]);
     }
 }

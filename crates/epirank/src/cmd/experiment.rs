@@ -24,8 +24,8 @@ pub struct ExperimentArgs {
 enum ExperimentCommand {
     /// Train and evaluate every Table 1 row in the full and masked settings.
     Table1(Table1Args),
-    /// Draw the data-scaling curves of finished `train rerank` runs (R@1 of
-    /// global, RRT and fused against training instances, validation and test).
+    /// Draw the data-scaling curves of finished `train rerank` runs or `experiment table1`
+    /// seeds (R@1 of global, RRT and fused against training instances, validation and test).
     Scaling(ScalingArgs),
     /// The paper's Table 3 protocol: a reranker trained on one dataset, tested on another's
     /// test split (global, RRT and fused rankings through index → search → eval).
@@ -34,8 +34,9 @@ enum ExperimentCommand {
 
 #[derive(Args)]
 pub struct ScalingArgs {
-    /// Finished `train rerank` run folders (one point each; their training
-    /// manifests give the instance counts, their configs the recipe).
+    /// Finished `train rerank` run folders, or `experiment table1` seed folders
+    /// (`OUT/full/seed-0`: its rrt-frozen and rrt-fused rows), one point each; their
+    /// training manifests give the instance counts, their configs the recipe.
     #[arg(long, num_args = 1.., required = true)]
     runs: Vec<PathBuf>,
     /// The PNG to write.
