@@ -200,36 +200,47 @@ pub struct ScalingPoint {
     pub test: [f64; 3],
 }
 
+/// The JSON file `path`; `hint` (what `path` should belong to) goes into
+/// the error when it cannot be read.
+fn read_json(path: &std::path::Path, hint: &str) -> Result<Value> {
+    use anyhow::Context;
+    let t = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {} ({hint})", path.display()))?;
+    serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", path.display()))
+}
+
+/// The number at `v`, or an error naming `run` and `what` it should be.
+fn json_num(v: &Value, run: &std::path::Path, what: &str) -> Result<f64> {
+    use anyhow::Context;
+    v.as_f64()
+        .with_context(|| format!("{}: no number at {what}", run.display()))
+}
+
 /// Reads the scaling point of `run`: a finished `train rerank` run folder,
 /// or a seed folder of `experiment table1` (`…/full/seed-0`, holding the
 /// `rrt-frozen` row with its run and the `rrt-fused` row), whose test
 /// numbers are those rows' `metrics.json`.
 pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
-    use anyhow::Context;
     let rrt_run = run.join("rrt-frozen").join("run");
     if !rrt_run.join("config.json").is_file() {
         return read_scaling_run(run, None);
     }
-    let metrics = |row: &str| -> Result<Value> {
-        let p = run.join(row).join("metrics.json");
-        let t = std::fs::read_to_string(&p).with_context(|| {
-            format!(
-                "reading {} (is {} a finished `experiment table1` seed folder with the {row} row?)",
-                p.display(),
-                run.display()
-            )
-        })?;
-        serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", p.display()))
+    let metrics = |row: &str| {
+        let hint = format!(
+            "is {} a finished `experiment table1` seed folder with the {row} row?",
+            run.display()
+        );
+        read_json(&run.join(row).join("metrics.json"), &hint)
     };
     let (pure, fused) = (metrics("rrt-frozen")?, metrics("rrt-fused")?);
-    let num = |v: &Value, what: &str| -> Result<f64> {
-        v.as_f64()
-            .with_context(|| format!("{}: no number at {what}", run.display()))
-    };
     let test = [
-        num(&pure["global"]["R@1"], "rrt-frozen/metrics.json global.R@1")?,
-        num(&pure["R@1"], "rrt-frozen/metrics.json R@1")?,
-        num(&fused["R@1"], "rrt-fused/metrics.json R@1")?,
+        json_num(
+            &pure["global"]["R@1"],
+            run,
+            "rrt-frozen/metrics.json global.R@1",
+        )?,
+        json_num(&pure["R@1"], run, "rrt-frozen/metrics.json R@1")?,
+        json_num(&fused["R@1"], run, "rrt-fused/metrics.json R@1")?,
     ];
     // rrt-fused is selected from the rrt-frozen run (its fused best), so
     // that run's state names the fused row's epoch too.
@@ -242,26 +253,20 @@ pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
 /// RRT, fused R@1) replaces its own `metrics.json`.
 fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<ScalingPoint> {
     use anyhow::Context;
-    let read = |name: &str| -> Result<Value> {
-        let p = run.join(name);
-        let t = std::fs::read_to_string(&p).with_context(|| {
-            format!(
-                "reading {} (is {} a finished `train rerank` run?)",
-                p.display(),
-                run.display()
-            )
-        })?;
-        serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", p.display()))
-    };
+    let hint = format!("is {} a finished `train rerank` run?", run.display());
+    let read = |name: &str| read_json(&run.join(name), &hint);
     let config = read("config.json")?;
-    let metrics = match test {
-        Some(_) => Value::Null,
-        None => read("metrics.json")?,
-    };
     let state = read("state.json")?;
-    let num = |v: &Value, what: &str| -> Result<f64> {
-        v.as_f64()
-            .with_context(|| format!("{}: no number at {what}", run.display()))
+    let test = match test {
+        Some(t) => t,
+        None => {
+            let m = read("metrics.json")?;
+            [
+                json_num(&m["global"]["R@1"], run, "metrics.json global.R@1")?,
+                json_num(&m["R@1"], run, "metrics.json R@1")?,
+                json_num(&m["fused"]["R@1"], run, "metrics.json fused.R@1")?,
+            ]
+        }
     };
     let manifest = config["data"]["train_manifest"]
         .as_str()
@@ -286,7 +291,7 @@ fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<Sca
         let rec = log
             .get(e as usize)
             .with_context(|| format!("{}: log.jsonl has no epoch {e}", run.display()))?;
-        num(&rec[key], key)
+        json_num(&rec[key], run, key)
     };
     let fused_sel = &state["alt_best"]["fused"];
     Ok(ScalingPoint {
@@ -302,14 +307,7 @@ fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<Sca
             at(&state["best"], "val_R@1")?,
             at(fused_sel, "val_fused_R@1")?,
         ],
-        test: match test {
-            Some(t) => t,
-            None => [
-                num(&metrics["global"]["R@1"], "metrics.json global.R@1")?,
-                num(&metrics["R@1"], "metrics.json R@1")?,
-                num(&metrics["fused"]["R@1"], "metrics.json fused.R@1")?,
-            ],
-        },
+        test,
     })
 }
 
