@@ -11,6 +11,7 @@ use std::sync::Once;
 
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use serde_json::Value;
 
 /// Log fields that are not curves.
@@ -384,7 +385,11 @@ where
             Text::new(
                 format!("{n}"),
                 (n as f64, lo + 0.5),
-                ("sans-serif", 13).into_font().color(&BLACK.mix(0.7)),
+                // Centred on its count, so the largest stays inside the frame.
+                ("sans-serif", 13)
+                    .into_font()
+                    .color(&BLACK.mix(0.7))
+                    .pos(Pos::new(HPos::Center, VPos::Top)),
             )
         }))
         .map_err(err)?;
