@@ -201,13 +201,12 @@ pub struct ScalingPoint {
     pub test: [f64; 3],
 }
 
-/// The JSON file `path`; `hint` (what `path` should belong to) goes into
-/// the error when it cannot be read.
+/// The JSON file `path` (read by the data crate's reader, whose errors
+/// name the file); `hint` (what `path` should belong to) goes on top.
 fn read_json(path: &std::path::Path, hint: &str) -> Result<Value> {
     use anyhow::Context;
-    let t = std::fs::read_to_string(path)
-        .with_context(|| format!("reading {} ({hint})", path.display()))?;
-    serde_json::from_str(&t).with_context(|| format!("{}: malformed JSON", path.display()))
+    epirank_data::co3d::read_json(path)
+        .with_context(|| format!("reading {} ({hint})", path.display()))
 }
 
 /// The number at `v`, or an error naming `run` and `what` it should be.
