@@ -253,14 +253,13 @@ pub fn scaling_point(run: &std::path::Path) -> Result<ScalingPoint> {
 /// RRT, fused R@1) replaces its own `metrics.json`.
 fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<ScalingPoint> {
     use anyhow::Context;
+    let rd = crate::run::RunDir::open_existing(run)?;
     let hint = format!("is {} a finished `train rerank` run?", run.display());
-    let read = |name: &str| read_json(&run.join(name), &hint);
-    let config = read("config.json")?;
-    let state = read("state.json")?;
+    let config = read_json(&run.join("config.json"), &hint)?;
     let test = match test {
         Some(t) => t,
         None => {
-            let m = read("metrics.json")?;
+            let m = read_json(&run.join("metrics.json"), &hint)?;
             [
                 json_num(&m["global"]["R@1"], run, "metrics.json global.R@1")?,
                 json_num(&m["R@1"], run, "metrics.json R@1")?,
@@ -279,21 +278,25 @@ fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<Sca
         .collect::<std::collections::BTreeSet<_>>()
         .len();
     let aug = config["config"]["aug_views"].as_u64().unwrap_or(0);
-    let log: Vec<Value> = std::fs::read_to_string(run.join("log.jsonl"))?
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(serde_json::from_str)
-        .collect::<std::result::Result<_, _>>()?;
-    let at = |sel: &Value, key: &str| -> Result<f64> {
-        let e = sel["epoch"]
-            .as_u64()
-            .with_context(|| format!("{}: state.json has no selected epoch", run.display()))?;
+    let log = rd.log()?;
+    let best = rd.best()?.with_context(|| {
+        format!(
+            "{}: state.json has no selected epoch; {hint}",
+            run.display()
+        )
+    })?;
+    let fused = rd.alt_best(crate::rerank::FUSED)?.with_context(|| {
+        format!(
+            "{}: state.json has no fused selection; {hint}",
+            run.display()
+        )
+    })?;
+    let at = |epoch: usize, key: &str| -> Result<f64> {
         let rec = log
-            .get(e as usize)
-            .with_context(|| format!("{}: log.jsonl has no epoch {e}", run.display()))?;
+            .get(epoch)
+            .with_context(|| format!("{}: log.jsonl has no epoch {epoch}", run.display()))?;
         json_num(&rec[key], run, key)
     };
-    let fused_sel = &state["alt_best"]["fused"];
     Ok(ScalingPoint {
         run: run.to_path_buf(),
         instances,
@@ -303,9 +306,9 @@ fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<Sca
             "plain".into()
         },
         val: [
-            at(&state["best"], "val_global_R@1")?,
-            at(&state["best"], "val_R@1")?,
-            at(fused_sel, "val_fused_R@1")?,
+            at(best.epoch, "val_global_R@1")?,
+            at(best.epoch, "val_R@1")?,
+            at(fused.epoch, "val_fused_R@1")?,
         ],
         test,
     })
@@ -498,7 +501,10 @@ mod tests {
         );
         w(
             "state.json",
-            json!({"best": {"epoch": 1}, "alt_best": {"fused": {"epoch": 0}}}),
+            json!({"epochs_done": 2, "checkpoint": "ckpt/epoch-0001.safetensors", "finished": true,
+                   "best": {"epoch": 1, "score": 41.0, "weights": "ckpt/best-epoch-0001.safetensors"},
+                   "alt_best": {"fused": {"epoch": 0, "score": 62.0,
+                                          "weights": "ckpt/best-fused-epoch-0000.safetensors"}}}),
         );
         let log: String = (0..2)
             .map(|e| {
