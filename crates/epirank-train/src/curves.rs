@@ -255,7 +255,7 @@ fn read_scaling_run(run: &std::path::Path, test: Option<[f64; 3]>) -> Result<Sca
     use anyhow::Context;
     let rd = crate::run::RunDir::open_existing(run)?;
     let hint = format!("is {} a finished `train rerank` run?", run.display());
-    let config = read_json(&run.join("config.json"), &hint)?;
+    let config = rd.config().with_context(|| hint.clone())?;
     let test = match test {
         Some(t) => t,
         None => {

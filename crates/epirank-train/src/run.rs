@@ -84,12 +84,12 @@ impl RunDir {
     /// `config.json`, or checks that an existing run has the same config.
     pub fn open(dir: &Path, config: &Value) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let rd = Self {
+            dir: dir.to_path_buf(),
+        };
         let path = dir.join("config.json");
         if path.is_file() {
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            let old: Value = serde_json::from_str(&text)
-                .with_context(|| format!("{}: malformed JSON", path.display()))?;
+            let old = rd.config()?;
             if &old != config {
                 let diff = diff_keys(&old, config);
                 bail!(
@@ -101,9 +101,7 @@ impl RunDir {
         } else {
             write_json(&path, config)?;
         }
-        Ok(Self {
-            dir: dir.to_path_buf(),
-        })
+        Ok(rd)
     }
 
     /// An existing run folder, read as it is (no configuration check).
@@ -114,6 +112,14 @@ impl RunDir {
         Ok(Self {
             dir: dir.to_path_buf(),
         })
+    }
+
+    /// The run's `config.json`, as it was written.
+    pub fn config(&self) -> Result<Value> {
+        let path = self.dir.join("config.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}: malformed JSON", path.display()))
     }
 
     /// The final model of a finished run.

@@ -59,7 +59,7 @@ pub fn export_reranker(run: &Path, out: &Path, mut provenance: Value) -> Result<
     }
     // The epoch selected on the fused validation ranking: the run's own
     // selection, or its alternative one.
-    let config: Value = serde_json::from_str(&std::fs::read_to_string(run.join("config.json"))?)?;
+    let config = rd.config()?;
     let (path, best) = if config["config"]["select"] == FUSED {
         (rd.model_path(), rd.best()?)
     } else {
