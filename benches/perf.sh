@@ -19,6 +19,11 @@
 #          times the two epirank paths alone).
 # step:    one frozen-RRT training step, fp32 and bf16 (benches/rrt_step.sh).
 #
+# bf16 rows run only where the CPU computes bf16 natively (avx512_bf16 or
+# amx_bf16 in /proc/cpuinfo, the check `epirank` itself makes): libtorch's
+# emulation elsewhere takes tens of minutes here and measures nothing a user
+# would run. PERF_PRECISIONS="fp32 bf16" forces both.
+#
 # Needs `bash scripts/setup.sh` and `cargo build --release -p epirank`;
 # installs faiss-cpu into .venv when missing (knn).
 set -euo pipefail
@@ -36,18 +41,26 @@ tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 lscpu | sed -n 's/^Model name: *//p' | head -1 | sed 's/^/machine: /'
 echo "threads: $threads, reps: $reps, torch $($PY -c 'import torch; print(torch.__version__)')"
+if [[ -n ${PERF_PRECISIONS:-} ]]; then
+  read -r -a precs <<< "$PERF_PRECISIONS"
+elif grep -qwE 'avx512_bf16|amx_bf16' /proc/cpuinfo; then
+  precs=(fp32 bf16)
+else
+  precs=(fp32)
+  echo "no native bf16 on this CPU: bf16 rows skipped (PERF_PRECISIONS=\"fp32 bf16\" measures libtorch's emulation)"
+fi
 
 if [[ $what == all || $what == rerank ]]; then
   : > "$tmp/rerank.jsonl"
   for ((r = 0; r < reps; r++)); do
-    for p in fp32 bf16; do
+    for p in "${precs[@]}"; do
       $B bench rerank --pairs 100 --precision $p --threads "$threads" --device cpu --json >> "$tmp/rerank.jsonl"
       for a in official fast; do
         $PY benches/rerank_pytorch.py --pairs 100 --precision $p --attention $a --threads "$threads" >> "$tmp/rerank.jsonl"
       done
     done
   done
-  for p in fp32 bf16; do
+  for p in "${precs[@]}"; do
     $B bench gemm --precision $p --threads "$threads" --device cpu --json >> "$tmp/rerank.jsonl"
   done
   python3 - "$tmp/rerank.jsonl" <<'PY'
@@ -57,6 +70,7 @@ def ms(impl, p, att=None):
     return statistics.median(r["ms"] for r in rows if r["bench"] == "rerank" and r["impl"] == impl
                              and r["precision"] == p and r.get("attention") == att)
 peak = {r["precision"]: r["gflops"] for r in rows if r["bench"] == "gemm"}
+has16 = "bf16" in peak
 flop = 423.936e6 * 100
 print("\n| RRT, 100 pairs | ms | GFLOP/s | of its GEMM peak |")
 print("|---|---|---|---|")
@@ -66,15 +80,20 @@ for label, impl, p, att in [("PyTorch fp32 (official MHA)", "pytorch", "fp32", "
                             ("PyTorch bf16 autocast (fast MHA)", "pytorch", "bf16", "fast"),
                             ("epirank fp32", "epirank", "fp32", None),
                             ("epirank bf16", "epirank", "bf16", None)]:
+    if p not in peak:
+        continue
     m = ms(impl, p, att)
     g = flop / m / 1e6
     print(f"| {label} | {m:.1f} | {g:.0f} | {100 * g / peak[p]:.0f} % of {peak[p]:.0f} |")
-e32, e16 = ms("epirank", "fp32"), ms("epirank", "bf16")
+e32 = ms("epirank", "fp32")
 for att in ["official", "fast"]:
-    p32, p16 = ms("pytorch", "fp32", att), ms("pytorch", "bf16", att)
-    print(f"\nagainst PyTorch ({att} MHA): epirank bf16 / PyTorch fp32 = {e16 / p32:.2f}x (goal <= 0.5), "
-          f"epirank bf16 / PyTorch bf16 autocast = {e16 / p16:.2f}x (goal <= 1.0), "
-          f"epirank fp32 / PyTorch fp32 = {e32 / p32:.2f}x")
+    p32 = ms("pytorch", "fp32", att)
+    line = f"\nagainst PyTorch ({att} MHA): epirank fp32 / PyTorch fp32 = {e32 / p32:.2f}x"
+    if has16:
+        e16, p16 = ms("epirank", "bf16"), ms("pytorch", "bf16", att)
+        line += (f", epirank bf16 / PyTorch fp32 = {e16 / p32:.2f}x (goal <= 0.5), "
+                 f"epirank bf16 / PyTorch bf16 autocast = {e16 / p16:.2f}x (goal <= 1.0)")
+    print(line)
 PY
 fi
 
@@ -147,7 +166,7 @@ fi
 if [[ $what == all || $what == step ]]; then
   : > "$tmp/step.jsonl"
   for ((r = 0; r < reps; r++)); do
-    for prec in fp32 bf16; do
+    for prec in "${precs[@]}"; do
       bash benches/rrt_step.sh 16 "$threads" "$prec" | grep '^{' >> "$tmp/step.jsonl"
     done
   done
@@ -156,10 +175,12 @@ import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 med = lambda impl, prec: statistics.median(r["ms"] for r in rows if r["impl"] == impl and r["precision"] == prec)
 print()
-for prec in ("fp32", "bf16"):
+precs = [p for p in ("fp32", "bf16") if any(r["precision"] == p for r in rows)]
+for prec in precs:
     e, p = med("epirank", prec), med("pytorch", prec)
     ref = "PyTorch" if prec == "fp32" else "PyTorch bf16 autocast"
     print(f"frozen-RRT training step, batch 16 (32 pairs), {prec}: epirank {e:.1f} ms, {ref} {p:.1f} ms, ratio {e / p:.2f}x (goal <= 1.0)")
-print(f"epirank bf16 / fp32: {med('epirank', 'bf16') / med('epirank', 'fp32'):.2f}x")
+if "bf16" in precs:
+    print(f"epirank bf16 / fp32: {med('epirank', 'bf16') / med('epirank', 'fp32'):.2f}x")
 PY
 fi
