@@ -20,9 +20,9 @@
 # step:    one frozen-RRT training step, fp32 and bf16 (benches/rrt_step.sh).
 #
 # bf16 rows run only where the CPU computes bf16 natively (avx512_bf16 or
-# amx_bf16 in /proc/cpuinfo, the check `epirank` itself makes): libtorch's
-# emulation elsewhere takes tens of minutes here and measures nothing a user
-# would run. PERF_PRECISIONS="fp32 bf16" forces both.
+# amx_bf16 in /proc/cpuinfo, the check of epirank-model's precision.rs):
+# libtorch's emulation elsewhere takes minutes per reference call and
+# measures nothing a user would run. PERF_PRECISIONS="fp32 bf16" forces both.
 #
 # Needs `bash scripts/setup.sh` and `cargo build --release -p epirank`;
 # installs faiss-cpu into .venv when missing (knn).
