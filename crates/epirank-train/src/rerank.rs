@@ -106,6 +106,14 @@ pub struct RerankConfig {
     /// when fp32, so runs made before it resume unchanged.
     #[serde(default, skip_serializing_if = "Precision::is_fp32")]
     pub precision: Precision,
+    /// Lever e's residual form (issue #10): the match BCE is on
+    /// `a · cos + b + logit`, where `a · cos + b` is a fixed global term
+    /// ([`GlobalPrior`], fitted on the training pairs before the first
+    /// step), so the RRT learns what the global similarity misses; ranked by
+    /// `a · cos + logit`. Frozen stage only. Absent from the run config when
+    /// off, so runs made before it resume unchanged.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub residual: bool,
 }
 
 impl RerankConfig {
@@ -160,6 +168,9 @@ pub fn check_config(cfg: &RerankConfig, cache: &FeatureCache) -> Result<()> {
             cfg.label_smoothing
         );
     }
+    if cfg.residual && cfg.stage != Stage::Frozen {
+        bail!("the residual RRT's global term is the frozen global model's similarity: train it in the frozen stage");
+    }
     if cfg.pseudo_geometry.is_some() && cfg.epe {
         bail!("the EPE takes its geometry from cameras; pseudo-geometry trains the Epipolar Loss only");
     }
@@ -191,6 +202,193 @@ pub struct RerankTask<'a> {
     views: Option<ViewBank>,
     /// Pseudo ground-truth `F`s in place of cameras for the epipolar term.
     pseudo: Option<PseudoSource>,
+    /// The residual form's fixed global term and the training split's
+    /// global descriptors it is computed from.
+    residual: Option<Residual>,
+}
+
+/// The residual form's global term of each training pair.
+struct Residual {
+    prior: GlobalPrior,
+    /// Global descriptors `[N, 128]` of the training images (CPU, L2-normalised).
+    global: Vec<f32>,
+    dim: usize,
+}
+
+impl Residual {
+    /// `a · cos + b` of each `(i, j)` pair, on `device`.
+    fn term(&self, pairs: impl Iterator<Item = (usize, usize)>, device: Device) -> Tensor {
+        let d = self.dim;
+        let v: Vec<f32> = pairs
+            .map(|(i, j)| {
+                let cos: f32 = self.global[i * d..(i + 1) * d]
+                    .iter()
+                    .zip(&self.global[j * d..(j + 1) * d])
+                    .map(|(x, y)| x * y)
+                    .sum();
+                self.prior.logit(cos as f64) as f32
+            })
+            .collect();
+        Tensor::from_slice(&v).to_device(device)
+    }
+}
+
+/// The residual RRT's fixed global term `a · cos + b`: the logistic
+/// regression of the match label on the global similarity of the pairs the
+/// stage trains on (every anchor's other views against its hard negatives,
+/// each side weighted as the sampler draws them: one positive and one
+/// negative per anchor). It is the best the global similarity alone
+/// predicts a match; the RRT trained on top of it learns the rest.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GlobalPrior {
+    pub a: f64,
+    pub b: f64,
+}
+
+impl GlobalPrior {
+    /// The global term of a pair of similarity `cos`.
+    pub fn logit(&self, cos: f64) -> f64 {
+        self.a * cos + self.b
+    }
+
+    /// The weight `w` for which the fused score `cos / τ + w · logit`
+    /// ([`Score::Fused`]) ranks as the residual `a · cos + logit`.
+    pub fn fusion_w(&self) -> f64 {
+        1.0 / (self.a * epirank_model::loss::CONTRASTIVE_TEMPERATURE)
+    }
+
+    /// The test-time score of a residual RRT: [`Score::Fused`] at
+    /// [`Self::fusion_w`].
+    pub fn score(&self) -> Score {
+        Score::Fused { w: self.fusion_w() }
+    }
+
+    /// The prior of an RRT stage with `cfg` on the training split `cache`
+    /// (global descriptors `global`); `None` unless `cfg.residual`. The
+    /// same data gives the same prior, so training and evaluation compute
+    /// it alike.
+    pub fn of_training(
+        cfg: &RerankConfig,
+        cache: &FeatureCache,
+        global: &Tensor,
+    ) -> Result<Option<Self>> {
+        if !cfg.residual {
+            return Ok(None);
+        }
+        let g = global.to_device(Device::Cpu);
+        let hard = hard_negatives(&cache.labels, &g, cfg.hard_negative_k)?;
+        let instances = instances_of(&cache.labels);
+        let dim = g.size()[1] as usize;
+        let gv = Vec::<f32>::try_from(g.flatten(0, -1))?;
+        Self::fit(&cache.labels, &instances, &hard, &gv, dim).map(Some)
+    }
+
+    /// The fit over anchors with another view and a hard negative.
+    fn fit(
+        labels: &[u32],
+        instances: &[Vec<usize>],
+        hard: &[Vec<usize>],
+        global: &[f32],
+        dim: usize,
+    ) -> Result<Self> {
+        let cos = |i: usize, j: usize| -> f64 {
+            global[i * dim..(i + 1) * dim]
+                .iter()
+                .zip(&global[j * dim..(j + 1) * dim])
+                .map(|(x, y)| f64::from(x * y))
+                .sum()
+        };
+        let (mut x, mut y, mut w) = (Vec::new(), Vec::new(), Vec::new());
+        for (a, neg) in hard.iter().enumerate() {
+            let pos: Vec<usize> = instances[labels[a] as usize]
+                .iter()
+                .copied()
+                .filter(|&v| v != a)
+                .collect();
+            if pos.is_empty() || neg.is_empty() {
+                continue;
+            }
+            for (side, label) in [(&pos, 1.0), (neg, 0.0)] {
+                for &j in side {
+                    x.push(cos(a, j));
+                    y.push(label);
+                    w.push(1.0 / side.len() as f64);
+                }
+            }
+        }
+        if x.is_empty() {
+            bail!("the residual RRT's global term needs training anchors with another view and a hard negative; this split has none");
+        }
+        let (a, b) = logistic_fit(&x, &y, &w).context("fitting the residual RRT's global term")?;
+        if a <= 0.0 {
+            bail!("the global similarity does not rank matches above non-matches on this training split (fitted slope {a:.3}); the residual RRT has no global term to build on");
+        }
+        Ok(Self { a, b })
+    }
+}
+
+/// Weighted one-feature logistic regression `p = σ(a·x + b)` by Newton's
+/// method → `(a, b)`; refused where the classes separate (no finite fit:
+/// the slope grows without bound) or `x` has no spread.
+fn logistic_fit(x: &[f64], y: &[f64], w: &[f64]) -> Result<(f64, f64)> {
+    let range = x.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+        - x.iter().copied().fold(f64::INFINITY, f64::min);
+    if !(range.is_finite() && range > 0.0) {
+        bail!("the pairs' similarities carry no spread to fit on");
+    }
+    let separated = || {
+        anyhow::anyhow!("no finite fit: the global similarity separates the pairs' matches from their non-matches completely")
+    };
+    let (mut a, mut b) = (0.0f64, 0.0f64);
+    for _ in 0..100 {
+        let (mut ga, mut gb, mut haa, mut hab, mut hbb) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for ((&xi, &yi), &wi) in x.iter().zip(y).zip(w) {
+            let p = 1.0 / (1.0 + (-(a * xi + b)).exp());
+            let r = wi * (yi - p);
+            let h = wi * p * (1.0 - p);
+            ga += r * xi;
+            gb += r;
+            haa += h * xi * xi;
+            hab += h * xi;
+            hbb += h;
+        }
+        let det = haa * hbb - hab * hab;
+        if !(det.is_finite() && det > 0.0) {
+            return Err(separated());
+        }
+        let da = (hbb * ga - hab * gb) / det;
+        let db = (haa * gb - hab * ga) / det;
+        a += da;
+        b += db;
+        // A slope that swings the odds by e^50 across the data is the fit
+        // running off to infinity, not a model.
+        if !(a.is_finite() && b.is_finite()) || a.abs() * range > 50.0 {
+            return Err(separated());
+        }
+        if da.abs() < 1e-10 * (1.0 + a.abs()) && db.abs() < 1e-10 * (1.0 + b.abs()) {
+            return Ok((a, b));
+        }
+    }
+    Err(separated())
+}
+
+/// Per image of a split with global descriptors `g` `[N, D]` (CPU): the
+/// other instances' images among its global top `k`, its hard negatives.
+fn hard_negatives(labels: &[u32], g: &Tensor, k: usize) -> Result<Vec<Vec<usize>>> {
+    let n = labels.len();
+    let sims = tch::no_grad(|| g.matmul(&g.transpose(0, 1)));
+    let k = (k + 1).min(n) as i64;
+    let (_, top) = sims.topk(k, 1, true, true);
+    let top = Vec::<i64>::try_from(top.flatten(0, -1))?;
+    Ok((0..n)
+        .map(|a| {
+            top[a * k as usize..(a + 1) * k as usize]
+                .iter()
+                .map(|&j| j as usize)
+                .filter(|&j| labels[j] != labels[a])
+                .collect()
+        })
+        .collect())
 }
 
 /// Pseudo-geometry of the training images (module docs of
@@ -313,19 +511,21 @@ impl<'a> RerankTask<'a> {
         let n = cache.len();
         let instances = instances_of(&cache.labels);
         let g = global.to_device(Device::Cpu);
-        let sims = tch::no_grad(|| g.matmul(&g.transpose(0, 1)));
-        let k = (cfg.hard_negative_k + 1).min(n) as i64;
-        let (_, top) = sims.topk(k, 1, true, true);
-        let top = Vec::<i64>::try_from(top.flatten(0, -1))?;
-        let hard = (0..n)
-            .map(|a| {
-                top[a * k as usize..(a + 1) * k as usize]
-                    .iter()
-                    .map(|&j| j as usize)
-                    .filter(|&j| cache.labels[j] != cache.labels[a])
-                    .collect()
-            })
-            .collect();
+        if g.dim() != 2 || g.size()[0] != n as i64 {
+            bail!(
+                "global descriptors {:?} for a training split of {n} images",
+                g.size()
+            );
+        }
+        let hard = hard_negatives(&cache.labels, &g, cfg.hard_negative_k)?;
+        let residual = match GlobalPrior::of_training(&cfg, cache, &g)? {
+            Some(prior) => Some(Residual {
+                prior,
+                global: Vec::<f32>::try_from(g.flatten(0, -1))?,
+                dim: g.size()[1] as usize,
+            }),
+            None => None,
+        };
         Ok(Self {
             cfg,
             cache,
@@ -335,6 +535,7 @@ impl<'a> RerankTask<'a> {
             val: None,
             views: None,
             pseudo: None,
+            residual,
         })
     }
 
@@ -621,6 +822,7 @@ fn held_out_pair_loss(
     r: &Rescored,
     epe: bool,
     seed: u64,
+    prior: Option<(GlobalPrior, &Tensor)>,
 ) -> Result<f64> {
     let instances = instances_of(&cache.labels);
     let (mut a, mut b, mut y) = (Vec::new(), Vec::new(), Vec::new());
@@ -662,7 +864,19 @@ fn held_out_pair_loss(
         let out = model
             .matcher
             .forward(&src, &tgt, angles.as_ref().map(|(x, y)| (x, y)), None);
-        let l = match_loss(&out.logits, &Tensor::from_slice(cy).to_device(device));
+        let logits = match prior {
+            // The residual RRT's match logit includes its global term.
+            Some((p, g)) => {
+                let (ga, gb) = (
+                    g.index_select(0, &index(ca, g.device())),
+                    g.index_select(0, &index(cb, g.device())),
+                );
+                let cos = (ga * gb).sum_dim_intlist(-1, false, tch::Kind::Float);
+                &out.logits + (cos * p.a + p.b).to_device(device)
+            }
+            None => out.logits.shallow_clone(),
+        };
+        let l = match_loss(&logits, &Tensor::from_slice(cy).to_device(device));
         sum += l.double_value(&[]) * cy.len() as f64;
         count += cy.len();
     }
@@ -845,8 +1059,21 @@ impl Task for RerankTask<'_> {
             .iter()
             .map(|&m| f32::from(u8::from(m)))
             .collect();
+        // The residual form trains the RRT's logit on top of the fixed
+        // global term of each pair: (anchor, positive) × b, then
+        // (anchor, negative) × b.
+        let logits = match &self.residual {
+            Some(r) => {
+                let pairs = t
+                    .iter()
+                    .map(|x| (x.anchor, x.positive))
+                    .chain(t.iter().map(|x| (x.anchor, x.negative)));
+                &out.logits + r.term(pairs, device)
+            }
+            None => out.logits.shallow_clone(),
+        };
         let lm = smoothed_match_loss(
-            &out.logits,
+            &logits,
             &Tensor::from_slice(&labels).to_device(device),
             self.cfg.label_smoothing,
         );
@@ -882,18 +1109,33 @@ impl Task for RerankTask<'_> {
         )?;
         let ks = [1, 10];
         let gm = r.global_metrics(&cache.labels, &ks)?;
-        let rm = r.metrics(&cache.labels, &ks, Score::Logit)?;
+        // The residual RRT's own ranking is its global term plus its logit.
+        let prior = self.residual.as_ref().map(|x| x.prior);
+        let own = prior.map_or(Score::Logit, |p| p.score());
+        let rm = r.metrics(&cache.labels, &ks, own)?;
         let (w, fm) = r.best_fusion(&cache.labels, &ks)?;
-        let pair_loss = held_out_pair_loss(model, cache, &r, self.cfg.epe, val.seed)?;
+        let pair_loss = held_out_pair_loss(
+            model,
+            cache,
+            &r,
+            self.cfg.epe,
+            val.seed,
+            prior.map(|p| (p, &val.global)),
+        )?;
+        let mut terms = vec![
+            ("pair_loss", pair_loss),
+            ("R@1", 100.0 * rm.r_at_k[0].1),
+            ("mAP", 100.0 * rm.map),
+            ("global_R@1", 100.0 * gm.r_at_k[0].1),
+            ("fused_R@1", 100.0 * fm.r_at_k[0].1),
+            ("fused_w", w),
+        ];
+        if prior.is_some() {
+            let lm = r.metrics(&cache.labels, &ks, Score::Logit)?;
+            terms.push(("logit_R@1", 100.0 * lm.r_at_k[0].1));
+        }
         Ok(Some(Validation {
-            terms: vec![
-                ("pair_loss", pair_loss),
-                ("R@1", 100.0 * rm.r_at_k[0].1),
-                ("mAP", 100.0 * rm.map),
-                ("global_R@1", 100.0 * gm.r_at_k[0].1),
-                ("fused_R@1", 100.0 * fm.r_at_k[0].1),
-                ("fused_w", w),
-            ],
+            terms,
             score: match self.cfg.select {
                 Selection::Reranked => selection_score(&rm),
                 Selection::Fused => selection_score(&fm),
@@ -929,7 +1171,9 @@ mod tests {
     use crate::evaluate::{attention_agreement, evaluate_reranking};
     use crate::global::global_descriptors;
     use crate::testutil::*;
+    use epirank_model::loss::CONTRASTIVE_TEMPERATURE;
     use rand::SeedableRng;
+    use tch::Kind;
 
     fn rerank_cfg(epi: EpiLoss, epe: bool) -> RerankConfig {
         RerankConfig {
@@ -950,6 +1194,7 @@ mod tests {
             aug_views: 0,
             pseudo_geometry: None,
             precision: Precision::Fp32,
+            residual: false,
         }
     }
 
@@ -1112,6 +1357,138 @@ mod tests {
         let mut c = cfg;
         c.epe = true;
         assert!(RerankTask::new(c, &cache, &global, None).is_err());
+    }
+
+    #[test]
+    fn logistic_fit_recovers_its_model_and_refuses_separated_classes() {
+        let x: Vec<f64> = (0..41).map(|i| -1.0 + 0.05 * f64::from(i)).collect();
+        let w = vec![1.0; x.len()];
+        // Targets on the model's own curve: the fit is that model exactly.
+        let y: Vec<f64> = x
+            .iter()
+            .map(|&v| 1.0 / (1.0 + (3.0 - 10.0 * v).exp()))
+            .collect();
+        let (a, b) = logistic_fit(&x, &y, &w).unwrap();
+        assert!((a - 10.0).abs() < 1e-6 && (b + 3.0).abs() < 1e-6, "{a} {b}");
+        // A weight counts like a repeated sample.
+        let (x2, y2) = (
+            [x.clone(), x.clone()].concat(),
+            [y.clone(), y.clone()].concat(),
+        );
+        let y3: Vec<f64> = y.iter().map(|&v| (v + 0.5) / 2.0).collect();
+        let (xw, yw) = (
+            [x.clone(), x.clone()].concat(),
+            [y.clone(), y3.clone()].concat(),
+        );
+        let fit_w = logistic_fit(&xw, &yw, &[vec![2.0; 41], vec![1.0; 41]].concat()).unwrap();
+        let (xr, yr) = ([x2, x.clone()].concat(), [y2, y3].concat());
+        let fit_r = logistic_fit(&xr, &yr, &[1.0; 123]).unwrap();
+        assert!((fit_w.0 - fit_r.0).abs() < 1e-9 && (fit_w.1 - fit_r.1).abs() < 1e-9);
+        // Classes a threshold separates have no finite fit.
+        let hard: Vec<f64> = x.iter().map(|&v| f64::from(u8::from(v > 0.0))).collect();
+        assert!(logistic_fit(&x, &hard, &w).is_err());
+    }
+
+    #[test]
+    fn residual_rrt_trains_and_ranks_on_top_of_the_global_term() {
+        let _g = crate::TORCH_RNG.lock();
+        // The toy's views are so alike that the global similarity separates
+        // matches from non-matches outright (no finite fit, refused); more
+        // noise makes the two overlap, as on real data.
+        let mut cache = toy_cache();
+        cache.maps = &cache.maps + Tensor::randn_like(&cache.maps) * 2.0;
+        let mut m = small_rrt();
+        let global = global_descriptors(&m, &cache);
+        assert!(GlobalPrior::of_training(
+            &RerankConfig {
+                residual: true,
+                ..rerank_cfg(EpiLoss::None, false)
+            },
+            &toy_cache(),
+            &global_descriptors(&m, &toy_cache()),
+        )
+        .is_err());
+        let plain_cfg = rerank_cfg(EpiLoss::None, false);
+        let cfg = RerankConfig {
+            residual: true,
+            ..plain_cfg.clone()
+        };
+        assert!(GlobalPrior::of_training(&plain_cfg, &cache, &global)
+            .unwrap()
+            .is_none());
+        let prior = GlobalPrior::of_training(&cfg, &cache, &global)
+            .unwrap()
+            .unwrap();
+        // Views of an instance share their base map: the global similarity
+        // ranks matches higher, so the fitted slope is positive.
+        assert!(prior.a > 0.0, "{prior:?}");
+        assert!((prior.fusion_w() * prior.a * CONTRASTIVE_TEMPERATURE - 1.0).abs() < 1e-12);
+        let val = || RerankVal {
+            cache: &cache,
+            global: global.shallow_clone(),
+            manifest: None,
+            k: 8,
+            queries: 18,
+            seed: 0,
+        };
+        let mut plain = RerankTask::new(plain_cfg, &cache, &global, None)
+            .unwrap()
+            .with_validation(val());
+        let mut res = RerankTask::new(cfg.clone(), &cache, &global, None)
+            .unwrap()
+            .with_validation(val());
+        // One batch, both ways: the residual's BCE is on the global term
+        // plus the very logits the plain task trains.
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let t: Vec<Triplet> = (0..6).map(|i| res.triplet(3 * i, &mut rng)).collect();
+        let lp = plain
+            .loss(&m, t.clone(), 0, &mut rng)
+            .unwrap()
+            .loss
+            .double_value(&[]);
+        let lr = res
+            .loss(&m, t.clone(), 0, &mut rng)
+            .unwrap()
+            .loss
+            .double_value(&[]);
+        let pairs = res.pairs(&m, &t).unwrap();
+        let logits = m.matcher.forward(&pairs.src, &pairs.tgt, None, None).logits;
+        let cos =
+            |i: usize, j: usize| (global.get(i as i64) * global.get(j as i64)).sum(Kind::Float);
+        let term: Vec<Tensor> = t
+            .iter()
+            .map(|x| (x.anchor, x.positive))
+            .chain(t.iter().map(|x| (x.anchor, x.negative)))
+            .map(|(i, j)| cos(i, j) * prior.a + prior.b)
+            .collect();
+        let y = Tensor::from_slice(&[[1f32; 6], [0f32; 6]].concat());
+        let want = match_loss(&(logits + Tensor::stack(&term, 0)), &y).double_value(&[]);
+        assert!(
+            (lr - want).abs() < 1e-5,
+            "residual loss {lr}, by hand {want}"
+        );
+        assert!(
+            (lr - lp).abs() > 1e-3,
+            "the global term changed nothing: {lr} {lp}"
+        );
+        // It trains, and validates on its own ranking: the global term plus
+        // the logit, beside the logit alone.
+        let log = fit_in_tmp(&mut m, &mut res, 10, 1e-4, trainable(Stage::Frozen));
+        let l = |i: usize| log[i]["match"].as_f64().unwrap();
+        assert!(l(9) < l(0), "match loss did not fall: {log:?}");
+        let v = res.validate(&m).unwrap().unwrap();
+        let term = |k: &str| v.terms.iter().find(|t| t.0 == k).map(|t| t.1);
+        let r = rescore(&m, &cache, &global, 8, Some(18), false, 0).unwrap();
+        let own = r.metrics(&cache.labels, &[1, 10], prior.score()).unwrap();
+        let bare = r.metrics(&cache.labels, &[1, 10], Score::Logit).unwrap();
+        assert_eq!(term("R@1"), Some(100.0 * own.r_at_k[0].1));
+        assert_eq!(term("logit_R@1"), Some(100.0 * bare.r_at_k[0].1));
+        // Only the frozen stage has a fixed global term to build on.
+        let ft = RerankConfig {
+            stage: Stage::Finetune,
+            ..cfg
+        };
+        assert!(check_config(&ft, &cache).is_err());
     }
 
     #[test]

@@ -106,6 +106,7 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
         aug_views: 0,
         pseudo_geometry: None,
         precision: Precision::Fp32,
+        residual: false,
     }
 }
 

@@ -20,8 +20,8 @@ use crate::extract::{lite0_weights, sha256_file};
 use crate::global::{global_descriptors, GlobalConfig, GlobalImageTask, GlobalTask, ImageSplit};
 use crate::output::{emit, write_json};
 use crate::rerank::{
-    check_config, trainable, EpiLoss, ImageSource, PseudoSource, RerankConfig, RerankTask,
-    RerankVal, Selection, Stage, FUSED,
+    check_config, trainable, EpiLoss, GlobalPrior, ImageSource, PseudoSource, RerankConfig,
+    RerankTask, RerankVal, Selection, Stage, FUSED,
 };
 use crate::run::{fit, FitSpec, RunDir};
 use crate::split::MIN_INSTANCES_FOR_VAL;
@@ -51,10 +51,15 @@ pub enum Method {
     /// `rrt-epi`'s runs (the same trajectories), fused like `rrt-fused`:
     /// epoch, λ and `w` chosen on the fused validation ranking.
     RrtFusedEpi,
+    /// Beyond the paper (issue #10, lever e's other form): an RRT trained as
+    /// a residual on a fixed global term ([`crate::rerank::GlobalPrior`]),
+    /// ranked by that term plus its logit; its epoch chosen on that ranking
+    /// on validation.
+    RrtResidual,
 }
 
 impl Method {
-    pub const ALL: [Method; 10] = [
+    pub const ALL: [Method; 11] = [
         Method::GlobalPretrained,
         Method::GlobalTrained,
         Method::RrtFrozen,
@@ -65,17 +70,19 @@ impl Method {
         Method::RrtMaxepi,
         Method::RrtFused,
         Method::RrtFusedEpi,
+        Method::RrtResidual,
     ];
 
     /// The order `experiment table1` runs the rows in, each over all seeds
     /// before the next: the cheap rows first, so that a run stopped part way
     /// leaves whole rows (every seed) rather than whole seeds. Each row trains
     /// what it builds on (the global head, `rrt-frozen`) when it is missing.
-    pub const RUN_ORDER: [Method; 10] = [
+    pub const RUN_ORDER: [Method; 11] = [
         Method::GlobalPretrained,
         Method::GlobalTrained,
         Method::RrtFrozen,
         Method::RrtFused,
+        Method::RrtResidual,
         Method::RrtFinetune,
         Method::RrtEpeOracle,
         Method::RrtEpe,
@@ -96,6 +103,7 @@ impl Method {
             Method::RrtMaxepi => "rrt-maxepi",
             Method::RrtFused => "rrt-fused",
             Method::RrtFusedEpi => "rrt-fused-epi",
+            Method::RrtResidual => "rrt-residual",
         }
     }
 
@@ -112,6 +120,7 @@ impl Method {
             Method::RrtMaxepi => "RRT w/ Max-Epipolar Loss",
             Method::RrtFused => "RRT (frozen) fused with global, w on val",
             Method::RrtFusedEpi => "RRT w/ Epipolar Loss fused with global, w on val",
+            Method::RrtResidual => "RRT trained as a residual on the global score",
         }
     }
 
@@ -148,6 +157,10 @@ impl Method {
                 epi: EpiLoss::Epi,
                 select: Selection::Fused,
                 ..base
+            }),
+            Method::RrtResidual => Some(RerankConfig {
+                residual: true,
+                ..plain
             }),
         }
     }
@@ -822,7 +835,10 @@ fn rrt_row(
         None => cfg.epe.into(),
     };
     let rescored = rescore(&m, test, &globals.test, preset.k, None, epe, seed)?;
-    let (score, fusion_w) = if fused {
+    let prior = GlobalPrior::of_training(&cfg, &sd.train, &globals.train)?;
+    let (score, fusion_w) = if let Some(p) = prior {
+        (p.score(), None)
+    } else if fused {
         let v = rescore(
             &m,
             &sd.val,
@@ -861,6 +877,9 @@ fn rrt_row(
     r["selected_epoch"] = json!(selected.map(|b| b.epoch));
     r["fusion_w"] = json!(fusion_w);
     r["lambda"] = json!(lambda);
+    if let Some(p) = prior {
+        r["residual_prior"] = json!({"a": p.a, "b": p.b, "w": p.fusion_w()});
+    }
     if let Some(g) = &geo {
         let (pairs, reliable) = g.counts();
         r["estimated_f"] = json!({"pairs": pairs, "reliable": reliable});

@@ -19,7 +19,7 @@ use crate::cache::{backbone_cache, finetuned_test_cache, FeatureCache};
 use crate::evaluate::{attention_agreement, rescore, Score};
 use crate::global::{global_descriptors, GlobalConfig};
 use crate::output::write_json;
-use crate::rerank::{EpiLoss, RerankConfig, Stage, FUSED};
+use crate::rerank::{EpiLoss, GlobalPrior, RerankConfig, Stage, FUSED};
 use crate::run::RunDir;
 
 /// Where and on what a stage trains.
@@ -90,6 +90,7 @@ pub fn method_name(cfg: &RerankConfig) -> &'static str {
         (_, _, true) => "rrt-epe-oracle",
         (_, EpiLoss::Epi, _) => "rrt-epi",
         (_, EpiLoss::MaxEpi, _) => "rrt-maxepi",
+        _ if cfg.residual => "rrt-residual",
         _ => "rrt-frozen",
     }
 }
@@ -222,9 +223,11 @@ pub fn train_rerank(
     let test = finetuned.as_ref().unwrap_or(&sd.test);
     let k = k.unwrap_or(preset.k);
     let rescored = rescore(&m, test, &globals.test, k, None, cfg.epe, r.seed)?;
+    // A residual RRT ranks by its global term plus its logit.
+    let prior = GlobalPrior::of_training(cfg, &sd.train, &globals.train)?;
     let (gmet, rmet) = (
         rescored.global_metrics(&test.labels, &KS)?,
-        rescored.metrics(&test.labels, &KS, Score::Logit)?,
+        rescored.metrics(&test.labels, &KS, prior.map_or(Score::Logit, |p| p.score()))?,
     );
     let agree = attention_agreement(&m, test, preset.agreement_pairs, cfg.epe, r.seed)?;
     let mut v = rmet.to_json();
@@ -266,6 +269,9 @@ pub fn train_rerank(
         f["w"] = json!(w);
         f["selected_epoch"] = json!(alt.map_or(best_epoch, |b| Some(b.epoch)));
         v["fused"] = f;
+    }
+    if let Some(p) = prior {
+        v["residual_prior"] = json!({"a": p.a, "b": p.b, "w": p.fusion_w()});
     }
     v["method"] = json!(method_name(cfg));
     v["setting"] = json!(sd.setting);

@@ -143,6 +143,11 @@ struct RerankArgs {
     /// Select the epoch on the fused validation ranking (global + w·logit, the rrt-fused row).
     #[arg(long)]
     select_fused: bool,
+    /// Train the RRT as a residual on a fixed global term (a·cos + b, fitted on the training
+    /// pairs; the rrt-residual row): its match BCE is on a·cos + b + logit, and it ranks by
+    /// a·cos + logit (frozen stage).
+    #[arg(long)]
+    residual: bool,
     /// Take the Epipolar Loss's F from this pseudo-geometry (`epirank dataset pseudo-geometry`
     /// of the training manifest) instead of from cameras; pairs it does not hold as reliable
     /// get no epipolar term.
@@ -220,6 +225,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 }
                 cfg.pseudo_geometry = Some(p.clone());
             }
+            cfg.residual = a.residual;
             if a.select_fused {
                 cfg.select = epirank_train::rerank::Selection::Fused;
             }
