@@ -518,13 +518,15 @@ impl<'a> RerankTask<'a> {
             );
         }
         let hard = hard_negatives(&cache.labels, &g, cfg.hard_negative_k)?;
-        let residual = match GlobalPrior::of_training(&cfg, cache, &g)? {
-            Some(prior) => Some(Residual {
-                prior,
-                global: Vec::<f32>::try_from(g.flatten(0, -1))?,
-                dim: g.size()[1] as usize,
-            }),
-            None => None,
+        // The fit `GlobalPrior::of_training` makes, on the hard negatives
+        // just found.
+        let residual = if cfg.residual {
+            let dim = g.size()[1] as usize;
+            let global = Vec::<f32>::try_from(g.flatten(0, -1))?;
+            let prior = GlobalPrior::fit(&cache.labels, &instances, &hard, &global, dim)?;
+            Some(Residual { prior, global, dim })
+        } else {
+            None
         };
         Ok(Self {
             cfg,
