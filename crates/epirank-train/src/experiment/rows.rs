@@ -91,6 +91,20 @@ impl Method {
         Method::RrtMaxepi,
     ];
 
+    /// Rows `experiment table1` runs only when `--methods` names them:
+    /// `rrt-residual` measured no gain over `rrt-fused` (README, "The
+    /// residual form of lever e") and costs a third RRT run per group.
+    pub const OPT_IN: [Method; 1] = [Method::RrtResidual];
+
+    /// The rows `experiment table1` runs without `--methods`, in
+    /// [`Self::RUN_ORDER`].
+    pub fn defaults() -> Vec<Method> {
+        Self::RUN_ORDER
+            .into_iter()
+            .filter(|m| !Self::OPT_IN.contains(m))
+            .collect()
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Method::GlobalPretrained => "global-pretrained",
@@ -912,6 +926,10 @@ mod tests {
         assert!(at(Method::RrtFinetune) > at(Method::RrtFrozen));
         assert!(at(Method::RrtEpe) > at(Method::RrtEpeOracle));
         assert!(at(Method::RrtFusedEpi) > at(Method::RrtEpi));
+        // The default set is every row but the opt-in ones.
+        let d = Method::defaults();
+        assert_eq!(d.len() + Method::OPT_IN.len(), Method::RUN_ORDER.len());
+        assert!(!d.contains(&Method::RrtResidual) && d.contains(&Method::RrtFused));
     }
 
     #[test]

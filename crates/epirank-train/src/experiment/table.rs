@@ -80,7 +80,7 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     };
     let seeds: Vec<u64> = (a.first_seed..end).collect();
     let methods: Vec<Method> = if a.methods.is_empty() {
-        Method::RUN_ORDER.to_vec()
+        Method::defaults()
     } else {
         Method::RUN_ORDER
             .into_iter()

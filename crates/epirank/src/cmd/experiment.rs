@@ -68,7 +68,7 @@ pub struct Table1Args {
     /// Settings to run.
     #[arg(long, value_delimiter = ',', default_values_t = [Setting::Full, Setting::Masked])]
     pub settings: Vec<Setting>,
-    /// Rows to run (default: all).
+    /// Rows to run (default: all but rrt-residual, which runs only when named).
     #[arg(long, value_delimiter = ',', value_enum)]
     pub methods: Vec<Method>,
     /// Frozen-feature caches (shared between runs; names carry the manifest hash).
