@@ -257,6 +257,12 @@ impl GlobalPrior {
         1.0 / (self.a * epirank_model::loss::CONTRASTIVE_TEMPERATURE)
     }
 
+    /// What a row's or stage's `metrics.json` records of the fit
+    /// (`"residual_prior"`).
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({"a": self.a, "b": self.b, "w": self.fusion_w()})
+    }
+
     /// The test-time score of a residual RRT: [`Score::Fused`] at
     /// [`Self::fusion_w`].
     pub fn score(&self) -> Score {

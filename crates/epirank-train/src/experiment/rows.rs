@@ -892,7 +892,7 @@ fn rrt_row(
     r["fusion_w"] = json!(fusion_w);
     r["lambda"] = json!(lambda);
     if let Some(p) = prior {
-        r["residual_prior"] = json!({"a": p.a, "b": p.b, "w": p.fusion_w()});
+        r["residual_prior"] = p.to_json();
     }
     if let Some(g) = &geo {
         let (pairs, reliable) = g.counts();

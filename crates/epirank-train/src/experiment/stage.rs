@@ -271,7 +271,7 @@ pub fn train_rerank(
         v["fused"] = f;
     }
     if let Some(p) = prior {
-        v["residual_prior"] = json!({"a": p.a, "b": p.b, "w": p.fusion_w()});
+        v["residual_prior"] = p.to_json();
     }
     v["method"] = json!(method_name(cfg));
     v["setting"] = json!(sd.setting);
