@@ -47,6 +47,29 @@ pub enum Score {
     Fused { w: f64 },
 }
 
+impl Score {
+    /// The form a checkpoint's sidecar records (`"ranks_by"`):
+    /// `{"score": "logit"}` or `{"score": "fused", "w": w}`.
+    pub fn to_json(&self) -> serde_json::Value {
+        match self {
+            Score::Logit => serde_json::json!({"score": "logit"}),
+            Score::Fused { w } => serde_json::json!({"score": "fused", "w": w}),
+        }
+    }
+
+    /// Reads [`Self::to_json`]'s form back; `None` for anything else.
+    pub fn from_json(v: &serde_json::Value) -> Option<Score> {
+        match v["score"].as_str()? {
+            "logit" => Some(Score::Logit),
+            "fused" => v["w"]
+                .as_f64()
+                .filter(|w| w.is_finite())
+                .map(|w| Score::Fused { w }),
+            _ => None,
+        }
+    }
+}
+
 impl Rescored {
     /// Metrics over the queries of per-query rankings.
     fn metrics_of(&self, rankings: Vec<Vec<u32>>, labels: &[u32], ks: &[usize]) -> Result<Metrics> {

@@ -1157,10 +1157,62 @@ impl Task for RerankTask<'_> {
         }))
     }
 
+    /// The pure selection ranks by the logit (a residual RRT by its global
+    /// term plus the logit, with the fit recorded beside); the fused one by
+    /// the fused score at the weight its epoch's validation chose.
+    fn ranks_by(
+        &self,
+        selection: Option<&str>,
+        rec: Option<&serde_json::Value>,
+    ) -> Option<serde_json::Value> {
+        let pure = match selection {
+            None => self.cfg.select == Selection::Reranked,
+            Some(name) => name == RERANKED,
+        };
+        if pure {
+            let prior = self.residual.as_ref().map(|r| r.prior);
+            let mut v = prior.map_or(Score::Logit, |p| p.score()).to_json();
+            if let Some(p) = prior {
+                v["residual_prior"] = p.to_json();
+            }
+            Some(v)
+        } else {
+            let w = rec?["val_fused_w"].as_f64()?;
+            Some(Score::Fused { w }.to_json())
+        }
+    }
+
     fn lr_override(&self, epoch: usize) -> Option<f64> {
         (self.cfg.epi != EpiLoss::None && epoch >= self.cfg.epi_from_epoch)
             .then_some(self.cfg.epi_lr)
             .flatten()
+    }
+}
+
+/// The score the checkpoint at `path` ranks by, as the run that made it
+/// validated and selected it (its sidecar's `"ranks_by"`, written by
+/// [`crate::run::fit`]); `None` for a checkpoint that records none (not an
+/// RRT run's, or made by an older epirank).
+pub fn checkpoint_score(path: &std::path::Path) -> Result<Option<Score>> {
+    let side = epirank_model::model::sidecar_path(path);
+    let text = std::fs::read_to_string(&side).with_context(|| {
+        format!(
+            "reading {} (every checkpoint has a .json sidecar beside it)",
+            side.display()
+        )
+    })?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: malformed JSON", side.display()))?;
+    let r = &v["extra"]["ranks_by"];
+    if r.is_null() {
+        return Ok(None);
+    }
+    match Score::from_json(r) {
+        Some(s) => Ok(Some(s)),
+        None => bail!(
+            "{}: \"extra.ranks_by\" is {r}, not {{\"score\": \"logit\"}} or {{\"score\": \"fused\", \"w\": <number>}}",
+            side.display()
+        ),
     }
 }
 
@@ -1491,6 +1543,40 @@ mod tests {
         let bare = r.metrics(&cache.labels, &[1, 10], Score::Logit).unwrap();
         assert_eq!(term("R@1"), Some(100.0 * own.r_at_k[0].1));
         assert_eq!(term("logit_R@1"), Some(100.0 * bare.r_at_k[0].1));
+        // What each selection's checkpoint records that it ranks by: the
+        // residual's own score (with its fit) for the pure selection, the
+        // fused score at the selected epoch's weight for the fused one; a
+        // plain run's pure model ranks by the logit.
+        let fused_rec = serde_json::json!({"val_fused_w": 0.25});
+        let mut own_json = prior.score().to_json();
+        own_json["residual_prior"] = prior.to_json();
+        assert_eq!(res.ranks_by(None, None), Some(own_json.clone()));
+        assert_eq!(res.ranks_by(Some(RERANKED), None), Some(own_json));
+        let fused_json = Score::Fused { w: 0.25 }.to_json();
+        assert_eq!(
+            res.ranks_by(Some(FUSED), Some(&fused_rec)),
+            Some(fused_json)
+        );
+        assert_eq!(
+            plain.ranks_by(None, Some(&fused_rec)),
+            Some(Score::Logit.to_json())
+        );
+        assert_eq!(plain.ranks_by(Some(FUSED), None), None);
+        // A checkpoint's record reads back; a malformed one is refused.
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("m.safetensors");
+        m.save(
+            &ck,
+            serde_json::json!({"ranks_by": res.ranks_by(None, None)}),
+        )
+        .unwrap();
+        assert_eq!(checkpoint_score(&ck).unwrap(), Some(prior.score()));
+        m.save(&ck, serde_json::json!({})).unwrap();
+        assert_eq!(checkpoint_score(&ck).unwrap(), None);
+        m.save(&ck, serde_json::json!({"ranks_by": {"score": "fused"}}))
+            .unwrap();
+        let err = checkpoint_score(&ck).unwrap_err().to_string();
+        assert!(err.contains("ranks_by"), "{err}");
         // Only the frozen stage has a fixed global term to build on.
         let ft = RerankConfig {
             stage: Stage::Finetune,

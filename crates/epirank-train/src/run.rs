@@ -328,6 +328,14 @@ pub trait Task {
     fn validate(&mut self, _model: &RetrievalModel) -> Result<Option<Validation>> {
         Ok(None)
     }
+    /// The score the model of a selection ranks by, as its sidecar records
+    /// it (`"ranks_by"`, e.g. [`crate::evaluate::Score::to_json`]):
+    /// `selection` is `None` for the run's own model and an alternative's
+    /// name otherwise; `rec` is the selected epoch's log line (`None` when
+    /// the task does not validate). `None`: nothing to record.
+    fn ranks_by(&self, _selection: Option<&str>, _rec: Option<&Value>) -> Option<Value> {
+        None
+    }
 }
 
 /// One epoch's held-out evaluation: terms to log (as `val_<name>`) and the
@@ -422,7 +430,17 @@ pub fn fit<T: Task>(
         }
         let stats = train_epoch(run, model, task, &mut opt, spec, epoch, label)?;
         let val = tch::no_grad(|| task.validate(model))?;
-        record_epoch(run, model, &opt, spec, epoch, &stats, val.as_ref(), label)?;
+        record_epoch(
+            run,
+            model,
+            &*task,
+            &opt,
+            spec,
+            epoch,
+            &stats,
+            val.as_ref(),
+            label,
+        )?;
         new_epochs += 1;
     }
     if new_epochs == 0 {
@@ -433,7 +451,7 @@ pub fn fit<T: Task>(
             .as_ref()
             .map(|s| s.alt_best.clone())
             .unwrap_or_default();
-        save_final(run, model, spec, best.as_ref(), &alt_best)?;
+        save_final(run, model, &*task, spec, best.as_ref(), &alt_best)?;
         run.write_state(&State {
             epochs_done: start,
             checkpoint: state.map(|s| s.checkpoint).unwrap_or_default(),
@@ -564,9 +582,10 @@ fn train_epoch<T: Task>(
 /// consistent at every point: checkpoint, log line, `state.json`; then the
 /// final model (and a finished state) after the last epoch.
 #[allow(clippy::too_many_arguments)]
-fn record_epoch(
+fn record_epoch<T: Task>(
     run: &RunDir,
     model: &mut RetrievalModel,
+    task: &T,
     opt: &Optimizer,
     spec: &FitSpec,
     epoch: usize,
@@ -669,7 +688,7 @@ fn record_epoch(
         stats.wall_s
     ));
     if finished {
-        save_final(run, model, spec, best.as_ref(), &alt_best)?;
+        save_final(run, model, task, spec, best.as_ref(), &alt_best)?;
         run.write_state(&State {
             epochs_done: epoch + 1,
             checkpoint: rel(&run.dir, &ck),
@@ -684,21 +703,35 @@ fn record_epoch(
 /// Writes `model.safetensors`: the best validated epoch's weights when the
 /// task validates (loaded into `model` too), else the current ones; first
 /// `model-<name>.safetensors` for each alternative selection.
-fn save_final(
+fn save_final<T: Task>(
     run: &RunDir,
     model: &mut RetrievalModel,
+    task: &T,
     spec: &FitSpec,
     best: Option<&Best>,
     alt_best: &BTreeMap<String, Best>,
 ) -> Result<()> {
+    let log = run.log()?;
+    let line = |epoch: usize| {
+        log.iter()
+            .find(|r| r["epoch"].as_u64() == Some(epoch as u64))
+    };
+    // The score each model ranks by, where the task says (omitted if not).
+    let with_ranks_by = |mut extra: Value, r: Option<Value>| {
+        if let Some(r) = r {
+            extra["ranks_by"] = r;
+        }
+        extra
+    };
     for (name, b) in alt_best {
         let p = run.dir.join(&b.weights);
         load_strict(&mut model.vs, &p, "", &LoadOptions::default())
             .with_context(|| format!("loading the best {name} epoch from {}", p.display()))?;
         let selected = json!({"epoch": b.epoch, "score": b.score, "selection": name});
+        let extra = json!({"run": run.dir, "epochs": spec.epochs, "selected": selected});
         model.save(
             &run.alt_model_path(name),
-            json!({"run": run.dir, "epochs": spec.epochs, "selected": selected}),
+            with_ranks_by(extra, task.ranks_by(Some(name), line(b.epoch))),
         )?;
     }
     if let Some(b) = best {
@@ -707,10 +740,9 @@ fn save_final(
             .with_context(|| format!("loading the best validated epoch from {}", p.display()))?;
     }
     let selected = best.map(|b| json!({"epoch": b.epoch, "score": b.score}));
-    model.save(
-        &run.model_path(),
-        json!({"run": run.dir, "epochs": spec.epochs, "selected": selected, "log": run.log()?}),
-    )?;
+    let ranks_by = task.ranks_by(None, best.and_then(|b| line(b.epoch)));
+    let extra = json!({"run": run.dir, "epochs": spec.epochs, "selected": selected, "log": log});
+    model.save(&run.model_path(), with_ranks_by(extra, ranks_by))?;
     Ok(())
 }
 
@@ -741,6 +773,11 @@ mod tests {
                 score: v[self.epoch],
                 alt: vec![("alt", -v[self.epoch])],
             }))
+        }
+        /// Echoes what it was given: which selection, and the val score of
+        /// the log line (the selected epoch's).
+        fn ranks_by(&self, selection: Option<&str>, rec: Option<&Value>) -> Option<Value> {
+            Some(json!({"selection": selection, "val_score": rec.map(|r| r["val_score"].clone())}))
         }
         fn batches(&mut self, e: usize, rng: &mut ChaCha8Rng) -> Result<Vec<Vec<i64>>> {
             use rand::seq::SliceRandom;
@@ -886,6 +923,21 @@ mod tests {
         )
         .unwrap();
         assert_eq!(diff(&remap_w(&saved)), 0.0, "model.safetensors");
+        // Each model's sidecar records what the task says it ranks by,
+        // from its own selected epoch's log line.
+        let ranks_by = |p: &Path| {
+            let side = epirank_model::model::sidecar_path(p);
+            let v: Value = serde_json::from_str(&std::fs::read_to_string(side).unwrap()).unwrap();
+            v["extra"]["ranks_by"].clone()
+        };
+        assert_eq!(
+            ranks_by(&rd.model_path()),
+            json!({"selection": null, "val_score": 5.0})
+        );
+        assert_eq!(
+            ranks_by(&rd.alt_model_path("alt")),
+            json!({"selection": "alt", "val_score": 1.0})
+        );
         let mut again = model();
         let o = fit(&rd, &mut again, &mut with_val(), &spec(5, None), "v").unwrap();
         assert!(o.finished);

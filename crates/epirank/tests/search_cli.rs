@@ -305,6 +305,80 @@ fn search_of_an_index_reproduces_eval_and_rerank() {
     assert!(fails(&args).contains("--force"));
     check_report(d, &ix, &test, &model);
 
+    // Each of the run's models records the score it was validated on, and
+    // a search without --score ranks by it: the logit for model.safetensors
+    // (the pure selection), the fused score at the weight its own epoch's
+    // validation chose for model-fused.safetensors.
+    let ranks_by = |p: &Path| {
+        json(&PathBuf::from(format!("{}.json", p.display())))["extra"]["ranks_by"].clone()
+    };
+    assert_eq!(ranks_by(&model), serde_json::json!({"score": "logit"}));
+    let mf = r.join("model-fused.safetensors");
+    let w = ranks_by(&mf)["w"].as_f64().unwrap();
+    let epoch = json(&r.join("state.json"))["alt_best"]["fused"]["epoch"].clone();
+    let rec = lines(&r.join("log.jsonl"))
+        .into_iter()
+        .find(|l| l["epoch"] == epoch)
+        .unwrap();
+    assert_eq!(rec["val_fused_w"].as_f64(), Some(w), "{rec}");
+    let ixf = d.join("ix-fused");
+    ok(&[
+        "index",
+        "--manifest",
+        s(&test),
+        "--model",
+        s(&mf),
+        "--out",
+        s(&ixf),
+    ]);
+    let search_fused = |out: &Path, extra: &[&str]| {
+        let mut v = vec![
+            "search",
+            "--index",
+            s(&ixf),
+            "--queries",
+            s(&test),
+            "--k",
+            &all,
+            "--rerank-k",
+            "5",
+            "--rerank",
+            s(&mf),
+            "--out",
+            s(out),
+        ];
+        v.extend(extra);
+        ok(&v)
+    };
+    let (dflt, given) = (d.join("f-default.jsonl"), d.join("f-given.jsonl"));
+    let o = search_fused(&dflt, &[]);
+    assert!(o.contains(&format!("validated on: fused, w {w}")), "{o}");
+    let ws = w.to_string();
+    search_fused(&given, &["--score", "fused", "--fusion-w", &ws]);
+    assert_eq!(lines(&dflt), lines(&given));
+    // --score logit still overrides it; zero-shot takes its weight.
+    let o = search_fused(&d.join("f-logit.jsonl"), &["--score", "logit"]);
+    assert!(!o.contains("validated on"), "{o}");
+    let zf = d.join("zs-fused");
+    ok(&[
+        "experiment",
+        "zero-shot",
+        "--model",
+        s(&mf),
+        "--test",
+        s(&test),
+        "--out",
+        s(&zf),
+        "--rerank-k",
+        "5",
+        "--k",
+        &all,
+    ]);
+    assert_eq!(
+        json(&zf.join("zero-shot.json"))["fusion_w"].as_f64(),
+        Some(w)
+    );
+
     // A reranker other than the index's model is refused, naming both.
     let other = g.join("model.safetensors");
     let err = fails(&[

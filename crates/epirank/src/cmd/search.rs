@@ -61,7 +61,8 @@ pub struct SearchArgs {
     /// Rerank with this model: the one the index was made with (a checkpoint or shipped reranker).
     #[arg(long)]
     rerank: Option<PathBuf>,
-    /// Reranking score (default: fused for a shipped reranker, at its validated w; else logit).
+    /// Reranking score (default: the one the model records it was validated on — fused at its w
+    /// for a shipped reranker or a run's model-fused.safetensors, else logit).
     #[arg(long, value_enum, requires = "rerank")]
     score: Option<ScoreArg>,
     /// w of the fused score (implies --score fused).
@@ -149,23 +150,38 @@ pub fn run(a: SearchArgs) -> Result<()> {
                 );
             }
             let ex = Extractor::new(&p.to_string_lossy(), index.info.image_size, device)?;
-            let shipped_w = epirank_train::shipped::is_shipped(p)
-                .then(|| epirank_train::shipped::read_info(p).map(|i| i.fusion_w))
-                .transpose()?;
-            let score = match (a.score, a.fusion_w, shipped_w) {
+            // The score the model was validated on: a shipped reranker's
+            // fused weight, or what a run's checkpoint records.
+            let validated = if epirank_train::shipped::is_shipped(p) {
+                let w = epirank_train::shipped::read_info(p)?.fusion_w;
+                Some(Score::Fused { w })
+            } else {
+                epirank_train::rerank::checkpoint_score(p)?
+            };
+            let score = match (a.score, a.fusion_w, validated) {
                 (Some(ScoreArg::Logit), Some(_), _) => {
                     bail!("--fusion-w is the weight of --score fused")
                 }
                 (Some(ScoreArg::Logit), None, _) => Score::Logit,
                 (_, Some(w), _) => Score::Fused { w },
-                (Some(ScoreArg::Fused), None, Some(w)) | (None, None, Some(w)) => {
-                    Score::Fused { w }
-                }
-                (Some(ScoreArg::Fused), None, None) => {
-                    bail!("--score fused needs --fusion-w (only a shipped reranker carries its validated weight)")
-                }
+                (Some(ScoreArg::Fused), None, Some(s @ Score::Fused { .. })) => s,
+                (None, None, Some(s)) => s,
+                (Some(ScoreArg::Fused), None, _) => bail!(
+                    "--score fused needs --fusion-w: {} records no validated fusion weight (a shipped reranker, or an RRT run's model-fused.safetensors, carries one)",
+                    p.display()
+                ),
                 (None, None, None) => Score::Logit,
             };
+            if let (None, None, Some(s)) = (a.score, a.fusion_w, validated) {
+                emit(&format!(
+                    "reranking by the score {} was validated on: {}\n",
+                    p.display(),
+                    match s {
+                        Score::Logit => "the match logit".to_string(),
+                        Score::Fused { w } => format!("fused, w {w}"),
+                    }
+                ));
+            }
             Some((ex, score))
         }
         None => None,

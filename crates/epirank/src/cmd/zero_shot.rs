@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Command, FromArgMatches};
+use epirank_train::evaluate::Score;
 use epirank_train::output::{emit, write_atomic, write_json};
 use serde_json::{json, Value};
 
@@ -26,8 +27,8 @@ pub struct ZeroShotArgs {
     #[arg(long)]
     pub model: PathBuf,
     /// Weight w of the fused score (`cos / τ + w · logit`) as the reranker's validation chose it
-    /// (a run's metrics.json `fused.w`; a shipped reranker carries its own). Never pick it on the
-    /// test split.
+    /// (a run's metrics.json `fused.w`; a shipped reranker and a run's model-fused.safetensors
+    /// carry their own). Never pick it on the test split.
     #[arg(long)]
     pub fusion_w: Option<f64>,
     /// The other dataset's test manifest (JSONL: a CO3D-Retrieve test.jsonl, a SOP or folder manifest).
@@ -78,15 +79,17 @@ pub fn run(a: ZeroShotArgs) -> Result<()> {
         bail!("--k and --rerank-k must be at least 1");
     }
     let shipped = epirank_train::shipped::is_shipped(&a.model);
-    if a.fusion_w.is_none() && !shipped {
-        bail!(
-            "{} is not a shipped reranker, so it carries no validated fusion weight: pass --fusion-w, the `fused.w` of its run's metrics.json",
-            a.model.display()
-        );
-    }
+    // The fused row's weight: given, or the one the model was validated at.
     let w = match a.fusion_w {
         Some(w) => w,
-        None => epirank_train::shipped::read_info(&a.model)?.fusion_w,
+        None if shipped => epirank_train::shipped::read_info(&a.model)?.fusion_w,
+        None => match epirank_train::rerank::checkpoint_score(&a.model)? {
+            Some(Score::Fused { w }) => w,
+            _ => bail!(
+                "{} records no validated fusion weight (a shipped reranker, or an RRT run's model-fused.safetensors, carries one): pass --fusion-w, the `fused.w` of its run's metrics.json",
+                a.model.display()
+            ),
+        },
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let device = match a.device.device {
