@@ -7,17 +7,8 @@
 # Run from anywhere inside the repository.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
+bash scripts/bench_data.sh 500
 B=target/release/epirank
-[ -x $B ] || cargo build --release -p epirank
-[ -f runs/co3d-retrieve/test.jsonl ] || {
-  [ -d runs/synth ] || $B synth --out runs/synth
-  $B dataset co3d-retrieve --co3d-root runs/synth --out runs/co3d-retrieve
-}
-[ -f runs/co3d-retrieve-500/train.jsonl ] || {
-  [ -d runs/synth220 ] || $B synth --out runs/synth220 --instances-per-category 220
-  $B dataset co3d-retrieve --co3d-root runs/synth220 --out runs/co3d-retrieve-500 \
-      --test-from runs/co3d-retrieve/test.jsonl --train-per-category 50
-}
 for st in ${SETTINGS:-full}; do
 date -u +"%FT%T start $st"
 $B experiment table1 --data runs/co3d-retrieve-500 --out runs/t1-500bb-residual --seeds 1 --settings $st \
