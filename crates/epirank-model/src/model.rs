@@ -99,6 +99,22 @@ pub fn sidecar_path(ckpt: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// Reads the sidecar of the checkpoint (or shipped reranker) at `ckpt` as
+/// JSON; the callers check their own fields.
+pub fn read_sidecar(ckpt: &Path) -> Result<serde_json::Value, ModelError> {
+    let side = sidecar_path(ckpt);
+    let bad = |reason: String| ModelError::Sidecar {
+        path: side.clone(),
+        reason,
+    };
+    let text = std::fs::read_to_string(&side).map_err(|e| {
+        bad(format!(
+            "{e} (every checkpoint and shipped reranker has its .json sidecar beside it; copy both files)"
+        ))
+    })?;
+    serde_json::from_str(&text).map_err(|e| bad(format!("malformed JSON: {e}")))
+}
+
 /// Backbone + heads + RRT (module docs).
 #[derive(Debug)]
 pub struct RetrievalModel {
@@ -176,20 +192,11 @@ impl RetrievalModel {
 
     /// Reads the config of a checkpoint from its sidecar.
     pub fn read_config(path: &Path) -> Result<ModelConfig, ModelError> {
-        let side = sidecar_path(path);
-        let bad = |reason: String| ModelError::Sidecar {
-            path: side.clone(),
-            reason,
-        };
-        let text = std::fs::read_to_string(&side).map_err(|e| {
-            bad(format!(
-                "{e} (every checkpoint has a .json sidecar beside it)"
-            ))
-        })?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| bad(format!("malformed JSON: {e}")))?;
-        serde_json::from_value(v["config"].clone())
-            .map_err(|e| bad(format!("field \"config\": {e}")))
+        let v = read_sidecar(path)?;
+        serde_json::from_value(v["config"].clone()).map_err(|e| ModelError::Sidecar {
+            path: sidecar_path(path),
+            reason: format!("field \"config\": {e}"),
+        })
     }
 
     /// Loads a checkpoint (weights + sidecar), strictly.

@@ -58,5 +58,28 @@ fn checkpoint_round_trip_and_strictness() {
     let e = RetrievalModel::load(&path, Device::Cpu)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("sidecar"), "{e}");
+    assert!(
+        e.contains("sidecar") && e.contains("ckpt.safetensors.json"),
+        "{e}"
+    );
+    // The one sidecar reader every caller shares: damaged JSON and a
+    // missing field each name the file and what is wrong.
+    std::fs::write(&side, "{\"config\": ").unwrap();
+    let e = epirank_model::model::read_sidecar(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ckpt.safetensors.json") && e.contains("malformed JSON"),
+        "{e}"
+    );
+    std::fs::write(&side, "{\"extra\": {}}").unwrap();
+    assert_eq!(
+        epirank_model::model::read_sidecar(&path).unwrap(),
+        serde_json::json!({"extra": {}})
+    );
+    let e = RetrievalModel::read_config(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("ckpt.safetensors.json") && e.contains("\"config\""),
+        "{e}"
+    );
 }

@@ -1194,15 +1194,7 @@ impl Task for RerankTask<'_> {
 /// [`crate::run::fit`]); `None` for a checkpoint that records none (not an
 /// RRT run's, or made by an older epirank).
 pub fn checkpoint_score(path: &std::path::Path) -> Result<Option<Score>> {
-    let side = epirank_model::model::sidecar_path(path);
-    let text = std::fs::read_to_string(&side).with_context(|| {
-        format!(
-            "reading {} (every checkpoint has a .json sidecar beside it)",
-            side.display()
-        )
-    })?;
-    let v: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("{}: malformed JSON", side.display()))?;
+    let v = epirank_model::model::read_sidecar(path)?;
     let r = &v["extra"]["ranks_by"];
     if r.is_null() {
         return Ok(None);
@@ -1211,7 +1203,7 @@ pub fn checkpoint_score(path: &std::path::Path) -> Result<Option<Score>> {
         Some(s) => Ok(Some(s)),
         None => bail!(
             "{}: \"extra.ranks_by\" is {r}, not {{\"score\": \"logit\"}} or {{\"score\": \"fused\", \"w\": <number>}}",
-            side.display()
+            epirank_model::model::sidecar_path(path).display()
         ),
     }
 }

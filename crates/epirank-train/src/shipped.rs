@@ -113,13 +113,8 @@ pub fn export_reranker(run: &Path, out: &Path, mut provenance: Value) -> Result<
 /// parse as a [`ShippedInfo`] of this epirank's format.
 pub fn read_info(path: &Path) -> Result<ShippedInfo> {
     let side = epirank_model::model::sidecar_path(path);
-    let text = std::fs::read_to_string(&side).with_context(|| {
-        format!(
-            "reading {} (a shipped reranker has a .json sidecar)",
-            side.display()
-        )
-    })?;
-    let info: ShippedInfo = serde_json::from_str(&text)
+    let v = epirank_model::model::read_sidecar(path)?;
+    let info: ShippedInfo = serde_json::from_value(v)
         .with_context(|| format!("{}: not a shipped reranker's sidecar", side.display()))?;
     if info.format != FORMAT {
         bail!(
@@ -134,10 +129,7 @@ pub fn read_info(path: &Path) -> Result<ShippedInfo> {
 /// Whether `path` is a shipped reranker (its sidecar names the format)
 /// rather than a full checkpoint.
 pub fn is_shipped(path: &Path) -> bool {
-    std::fs::read_to_string(epirank_model::model::sidecar_path(path))
-        .ok()
-        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-        .is_some_and(|v| v["format"] == FORMAT)
+    epirank_model::model::read_sidecar(path).is_ok_and(|v| v["format"] == FORMAT)
 }
 
 /// Loads a shipped reranker onto the pretrained Lite0 backbone.
