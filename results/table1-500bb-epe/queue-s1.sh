@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Seed 1 of the finetune / EPE group on the default recipe (issue #10): full, then masked.
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 for s in full masked; do
 date -u +"%FT%T start $s seed 1"

@@ -2,7 +2,7 @@
 # Session 2026-12-21: data, then the default-recipe (lever d, bf16) full seed-0
 # group with every Table 1 row, in RUN_ORDER (each row resumable).
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 [ -f runs/co3d-retrieve/test.jsonl ] || { $B synth --out runs/synth && $B dataset co3d-retrieve --co3d-root runs/synth --out runs/co3d-retrieve; }
 [ -f runs/synth220/.done ] || { $B synth --out runs/synth220 --instances-per-category 220 && touch runs/synth220/.done; }

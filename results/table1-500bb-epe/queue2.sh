@@ -3,7 +3,7 @@
 # the rows the bf16 table lacks: rrt-finetune, rrt-epe-oracle, rrt-epe
 # (each row resumable; the finished ones are read back).
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 for st in full masked; do
   date -u +"%FT%T start $st"

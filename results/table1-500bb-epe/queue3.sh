@@ -2,7 +2,7 @@
 # Masked seed 0 of the same group, the EPE oracle row only beside the RRT
 # (the session's time left: rrt-finetune and rrt-epe are left for later).
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 date -u +"%FT%T start masked (queue3)"
 $B experiment table1 --data runs/co3d-retrieve-500 --out runs/table1-500bb --seeds 1 --settings masked \

@@ -2,7 +2,7 @@
 # After queue3: masked seed 0's rrt-finetune and rrt-epe rows (the finished
 # rows are read back), then the same table as full's.
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 while ! grep -q "done (queue3)" runs/table1-500bb/queue.log; do sleep 10; done
 B=target/release/epirank
 date -u +"%FT%T start masked (queue4)"

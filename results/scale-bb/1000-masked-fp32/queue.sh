@@ -4,7 +4,7 @@
 # EPYC), fp32 (this AVX2 EPYC has no native bf16), seed 0. Resumable: run it
 # again and `experiment table1` picks up the interrupted run at its last epoch.
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 date -u +"%FT%T start masked"
 $B experiment table1 --data runs/co3d-retrieve-1000 --out runs/t1-1000bb-masked --seeds 1 --settings masked \

@@ -3,7 +3,7 @@
 # the masked setting (the full curve has no masked twin), then the full
 # setting again, both fp32 (this AVX2 EPYC has no native bf16), seed 0.
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 for s in masked full; do
 date -u +"%FT%T start $s"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # 2,000-instance data-scaling point of the default recipe (issue #10 item 2b).
 set -euo pipefail
-cd /work/main
+cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 date -Is; echo "commit $(git rev-parse --short HEAD)"
 [ -f runs/co3d-retrieve/test.jsonl ] || { $B synth --out runs/synth && $B dataset co3d-retrieve --co3d-root runs/synth --out runs/co3d-retrieve; }
