@@ -5,7 +5,7 @@
 # SEEDS=N (default 1) runs seeds 0..N-1 into the same out folder: groups
 # already there are read back, the others train (head and backbone first).
 # Seed 0's head and backbone retrain bit for bit on the AMD EPYC AVX2 kind,
-# seed 1's do not (its kept groups came from another kind), so compare the
+# seeds 1-2's do not (their kept groups came from another kind), so compare the
 # head and backbone logs (times aside) before pairing a row with the kept
 # rows of results/table1-500bb-fp32. SETTINGS="full masked" for both
 # (default full). Builds its data where missing; resumable: run it again
