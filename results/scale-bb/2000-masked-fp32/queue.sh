@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Issue #10: the 2,000-instance point of the trained-backbone scaling curve in
 # the masked setting (the full setting's 2,000 point is bf16, results/scale-bb/
-# 2000), fp32 for a machine without native bf16, seed 0. About 5 hours on 2
-# cores: resumable across sessions — run it again and `experiment table1`
+# 2000), fp32 for a machine without native bf16, seed 0. About 6–8 hours on 2
+# cores (backbone ~1 h 40 min measured, RRT estimated from the 1,000 point): resumable across sessions — run it again and `experiment table1`
 # picks up the interrupted run at its last epoch (while runs/ survives).
 # Builds its data where missing; run from anywhere inside the repository.
 set -euo pipefail
