@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Issue #10: the 2,000-instance point of the trained-backbone scaling curve in
 # the masked setting (the full setting's 2,000 point is bf16, results/scale-bb/
-# 2000), fp32 for a machine without native bf16, seed 0. About 6–8 hours on 2
-# cores (the backbone's ~1 h 40 min measured, the RRT estimated from the
-# 1,000 point): resumable across sessions — run it again and `experiment
-# table1` picks up the interrupted run at its last epoch (while runs/ survives).
+# 2000), fp32 for a machine without native bf16, seed 0. About 6 hours on 2
+# cores, measured on an AVX2 EPYC (data and backbone ~1 h 50 min, 20 RRT
+# epochs of 466–698 s plus ~3 min of validation each ~4 h): resumable across
+# sessions — run it again and `experiment table1` picks up the interrupted run
+# at its last epoch (while runs/ survives).
 # Builds its data where missing; run from anywhere inside the repository.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
