@@ -5,10 +5,11 @@
 # fp32 for a machine without native bf16, seed 0. RRT epochs 10 instead of 20:
 # twice the instances per epoch, so the same number of steps as the 2,000
 # point's 20 epochs (whose best validation epoch was 9); the backbone keeps the
-# preset's 10 epochs. Expected about 7 hours on 2 cores (data ~20 min, the
-# backbone ~3 h, the RRT ~3.5 h), so several sessions: resumable — run it
-# again and `experiment table1` picks up the interrupted run at its last
-# epoch (while runs/ survives).
+# preset's 10 epochs. About 8 hours on 2 cores, measured in part on an AVX2
+# EPYC (data 13 min, extraction and head 22, backbone epochs of 925-1040 s
+# plus ~8 min of validation ~4 h 10 min; the RRT estimated at ~3.5 h), so
+# several sessions: resumable — run it again and `experiment table1` picks up
+# the interrupted run at its last epoch (while runs/ survives).
 # Builds its data where missing; run from anywhere inside the repository.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
