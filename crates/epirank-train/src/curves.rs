@@ -11,7 +11,6 @@ use std::sync::Once;
 
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
-use plotters::style::text_anchor::{HPos, Pos, VPos};
 use serde_json::Value;
 
 /// Log fields that are not curves.
@@ -356,12 +355,17 @@ where
     } else {
         (0.0, 100.0)
     };
+    // The log axis would label only powers of ten: tick every measured
+    // count instead, below the frame, where no legend can cover it.
+    let mut counts: Vec<f64> = points.iter().map(|p| p.instances as f64).collect();
+    counts.sort_by(f64::total_cmp);
+    counts.dedup();
     let mut chart = ChartBuilder::on(area)
         .caption(caption, ("sans-serif", 15))
         .margin(10)
         .x_label_area_size(34)
         .y_label_area_size(44)
-        .build_cartesian_2d((x0..x1).log_scale(), lo..hi)
+        .build_cartesian_2d((x0..x1).log_scale().with_key_points(counts), lo..hi)
         .map_err(err)?;
     chart
         .configure_mesh()
@@ -369,31 +373,6 @@ where
         .x_label_formatter(&|x| format!("{x:.0}"))
         .light_line_style(WHITE)
         .draw()
-        .map_err(err)?;
-    // The log axis labels only powers of ten: name every measured count.
-    let mut counts: Vec<usize> = points.iter().map(|p| p.instances).collect();
-    counts.sort();
-    counts.dedup();
-    // …but not the powers of ten, which the axis labels already.
-    counts.retain(|&n| {
-        let mut k = n;
-        while k >= 10 && k % 10 == 0 {
-            k /= 10;
-        }
-        k != 1
-    });
-    chart
-        .draw_series(counts.iter().map(|&n| {
-            Text::new(
-                format!("{n}"),
-                (n as f64, lo + 0.5),
-                // Centred on its count, so the largest stays inside the frame.
-                ("sans-serif", 13)
-                    .into_font()
-                    .color(&BLACK.mix(0.7))
-                    .pos(Pos::new(HPos::Center, VPos::Top)),
-            )
-        }))
         .map_err(err)?;
     let mut recipes: Vec<&str> = points.iter().map(|p| p.recipe.as_str()).collect();
     recipes.sort();
