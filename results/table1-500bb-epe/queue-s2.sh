@@ -8,10 +8,7 @@ set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 B=target/release/epirank
 M=global-pretrained,global-trained,rrt-frozen,rrt-fused,rrt-finetune,rrt-epe-oracle,rrt-epe
-[ -f runs/co3d-retrieve/test.jsonl ] || { $B synth --out runs/synth && $B dataset co3d-retrieve --co3d-root runs/synth --out runs/co3d-retrieve; }
-[ -f runs/synth220/.done ] || { $B synth --out runs/synth220 --instances-per-category 220 && touch runs/synth220/.done; }
-[ -f runs/co3d-retrieve-500/test.jsonl ] || $B dataset co3d-retrieve --co3d-root runs/synth220 --out runs/co3d-retrieve-500 \
-    --test-from runs/co3d-retrieve/test.jsonl --train-per-category 50
+bash scripts/bench_data.sh 500
 python3 scripts/keep_results.py restore results/table1-500bb-epe runs/table1-500bb
 for s in full masked; do
   date -u +"%FT%T start $s seed 2"
