@@ -10,6 +10,9 @@
 # plus ~8 min of validation ~4 h 10 min; the RRT estimated at ~3.5 h), so
 # several sessions: resumable — run it again and `experiment table1` picks up
 # the interrupted run at its last epoch (while runs/ survives).
+# Made on its second try (the first run folder was lost): about 2 h
+# on an AVX-512 BF16 EPYC over two sessions, 2026-12-24 (queue.log); the
+# result, no crossing (RRT 91.1 against global 93.1), is in the README.
 # Builds its data where missing; run from anywhere inside the repository.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
