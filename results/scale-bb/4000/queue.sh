@@ -8,6 +8,9 @@
 # 20 epochs; the backbone keeps the preset's 10 epochs. Resumable: run it
 # again and `experiment table1` picks up the interrupted run at its last
 # epoch (while runs/ survives). Run from anywhere inside the repository.
+# Made from a fresh clone on its second try (the first was lost with its
+# machine at RRT epoch 3): 110 min on an AVX-512 BF16 EPYC, 2026-12-24
+# (queue.log); no crossing (RRT 93.3 against global 95.6), in the README.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 bash scripts/bench_data.sh 4000
