@@ -5,8 +5,12 @@
 # 79.1); this reruns the rrt-frozen / rrt-fused rows with 20 epochs (twice
 # the steps; the learning rate decays over the 20) on the same frozen
 # backbone, seed 0, bf16, everything chosen on validation as before.
-# Decided before it ran: the scaling plot's 4,000 point becomes this run
-# (20 RRT epochs, as at 200-2,000) and the 10-epoch run stays a table row.
+# Decided while it ran (after epoch 2, before any test number): the scaling
+# plot's 4,000 point is this run (20 RRT epochs, as at 200-2,000) and the
+# 10-epoch run stays a table row.
+# Made 2026-12-24 13:23-14:36 on an AVX-512 BF16 EPYC (queue.log): pure RRT
+# 94.3 against global 95.6 (-1.3; -2.3 with 10 epochs), fused 95.8 (+0.2),
+# validation still rising at epoch 20; in the README.
 #
 # The global rows are not retrained: they are copied from runs/t1-4000bb
 # (made by results/scale-bb/4000/queue.sh, which reproduced its lost first
