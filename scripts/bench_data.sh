@@ -6,15 +6,17 @@
 # default benchmark's (README, "Data scaling with the test split fixed").
 # N up to 2000 draws from one 220-per-category generation (runs/synth220),
 # N from 2010 to 4000 from one 420-per-category generation (runs/synth420),
-# so every size up to 2000 keeps the manifests its runs were trained on.
+# N from 4010 to 8000 from one 820-per-category generation (runs/synth820),
+# so every size keeps the manifests its runs were trained on when a larger
+# generation is added.
 # Deterministic: the same files on every machine. Usage:
-# scripts/bench_data.sh [N ...] (N in 10..4000, a multiple of 10); run from
+# scripts/bench_data.sh [N ...] (N in 10..8000, a multiple of 10); run from
 # anywhere inside the repository.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 for n in "$@"; do
-  if ! [[ $n =~ ^[0-9]+$ ]] || ((n % 10 || n < 10 || n > 4000)); then
-    echo "scripts/bench_data.sh: $n is not a training-set size: give a multiple of 10 from 10 to 4000 (N/10 instances per category; the generations keep 200 per category beside the test split up to 2000, 400 above it)" >&2
+  if ! [[ $n =~ ^[0-9]+$ ]] || ((n % 10 || n < 10 || n > 8000)); then
+    echo "scripts/bench_data.sh: $n is not a training-set size: give a multiple of 10 from 10 to 8000 (N/10 instances per category; the generations keep 200 per category beside the test split up to 2000, 400 up to 4000, 800 above it)" >&2
     exit 2
   fi
 done
@@ -28,6 +30,7 @@ for n in "$@"; do
   [ -f runs/co3d-retrieve-$n/train.jsonl ] && continue
   per=220
   ((n <= 2000)) || per=420
+  ((n <= 4000)) || per=820
   [ -d runs/synth$per ] || $B synth --out runs/synth$per --instances-per-category $per
   $B dataset co3d-retrieve --co3d-root runs/synth$per --out runs/co3d-retrieve-$n \
       --test-from runs/co3d-retrieve/test.jsonl --train-per-category $((n / 10))
