@@ -10,6 +10,10 @@
 # the preset's 10 backbone epochs, the data of scripts/bench_data.sh 1000,
 # the epoch and w chosen on validation. The global rows are retrained (no
 # run folder of the 1,000 point survives) and should repeat its 92.4.
+# Made 2026-12-24 15:40-17:01 on an AVX-512 BF16 EPYC (queue.log): the
+# global rows repeated the 1,000 point's exactly (92.4); pure RRT 85.9
+# (-6.5; -10.7 with 20 epochs, -1.3 at 4,000 with 20), fused 92.5 (+0.1);
+# in the README.
 # Resumable: run it again and `experiment table1` picks up at the last
 # finished epoch (while runs/ survives). Run from anywhere inside the
 # repository.
