@@ -11,10 +11,4 @@
 # Run from anywhere inside the repository.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
-bash scripts/bench_data.sh 8000
-B=target/release/epirank
-date -u +"%FT%T start full (commit $(git rev-parse --short HEAD))"
-$B experiment table1 --data runs/co3d-retrieve-8000 --out runs/t1-8000bb --seeds 1 --settings full \
-    --methods global-pretrained,global-trained,rrt-frozen,rrt-fused --rrt-epochs 20 --precision bf16 --train-backbone true
-python3 scripts/keep_results.py save runs/t1-8000bb results/scale-bb/8000
-date -u +"%FT%T done full"
+bash scripts/scale_point.sh 8000 full 20 bf16 runs/t1-8000bb results/scale-bb/8000
