@@ -9,6 +9,9 @@
 # runs/t1-1000bb-r80 (which repeated the first 1,000 run's validation
 # numbers at every epoch) instead of retrained. Resumable while runs/
 # survives. Run from anywhere inside the repository.
+# Made 2026-12-24 17:21-17:53 on an AVX-512 BF16 EPYC (queue.log): pure RRT
+# 84.4 (-8.0 under the global 92.4; -10.7 with 20 epochs, -6.5 with 80),
+# fused the global ranking (w 0 on validation); in the README.
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 bash scripts/scale_point.sh 1000 full 40 bf16 runs/t1-1000bb-r40 results/scale-bb/1000-r40 runs/t1-1000bb-r80
