@@ -25,7 +25,7 @@
 set -euo pipefail
 cd "$(git -C "$(dirname "$0")" rev-parse --show-toplevel)"
 if (($# < 6 || $# > 7)); then
-    sed -n '8p' "$0" | sed 's/^# *//' >&2
+    echo "usage: scripts/scale_point.sh N SETTING RRT_EPOCHS PRECISION OUT KEEP [REUSE] (the header says what each is)" >&2
     exit 2
 fi
 n=$1 setting=$2 epochs=$3 precision=$4 out=${5%/} keep=${6%/} reuse=${7:-}
@@ -45,30 +45,33 @@ if ! [[ $epochs =~ ^[1-9][0-9]*$ ]]; then
 fi
 # 200 instances is the default benchmark itself (runs/co3d-retrieve, as the
 # curve's 200 point); every other size its own folder with the same test split.
-if [ "$n" = 200 ]; then
-    bash scripts/bench_data.sh
-    data=runs/co3d-retrieve
-else
-    bash scripts/bench_data.sh "$n"
-    data=runs/co3d-retrieve-$n
-fi
-B=target/release/epirank
-if [ -n "$reuse" ]; then
-    reuse=${reuse%/}
-    src=$reuse/$setting/seed-0
-    dst=$out/$setting/seed-0
-    if [ ! -d "$dst" ]; then
-        if [ ! -f "$src/global-trained/metrics.json" ]; then
-            echo "scripts/scale_point.sh: $src/global-trained is not finished (no metrics.json): run that point first, or leave REUSE out to train the global rows" >&2
-            exit 1
-        fi
-        rm -rf "$dst.part"
-        mkdir -p "$dst.part"
-        cp -r "$src/global-pretrained" "$src/global-trained" "$dst.part/"
-        sed -i "s#\"$reuse/$setting/#\"$out/$setting/#" "$dst.part/global-trained/backbone-run/config.json"
-        mv "$dst.part" "$dst"
+data=runs/co3d-retrieve-$n
+[ "$n" = 200 ] && data=runs/co3d-retrieve
+reuse=${reuse%/}
+src=$reuse/$setting/seed-0
+dst=$out/$setting/seed-0
+if [ -n "$reuse" ] && [ ! -d "$dst" ]; then
+    if [ ! -f "$src/global-trained/metrics.json" ]; then
+        echo "scripts/scale_point.sh: $src/global-trained is not finished (no metrics.json): run that point first, or leave REUSE out to train the global rows" >&2
+        exit 1
+    fi
+    # Its global rows must come from this size's data, not another's.
+    if ! grep -q "\"train_manifest\": \"$data/train.jsonl\"" "$src/global-trained/backbone-run/config.json"; then
+        echo "scripts/scale_point.sh: $src/global-trained/backbone-run/config.json was not trained on $data/train.jsonl (N $n): give a REUSE run of the same size" >&2
+        exit 1
     fi
 fi
+sizes=("$n")
+[ "$n" = 200 ] && sizes=()
+bash scripts/bench_data.sh "${sizes[@]}"
+if [ -n "$reuse" ] && [ ! -d "$dst" ]; then
+    rm -rf "$dst.part"
+    mkdir -p "$dst.part"
+    cp -r "$src/global-pretrained" "$src/global-trained" "$dst.part/"
+    sed -i "s#\"$reuse/$setting/#\"$out/$setting/#" "$dst.part/global-trained/backbone-run/config.json"
+    mv "$dst.part" "$dst"
+fi
+B=target/release/epirank
 date -u +"%FT%T start $setting, N $n, $epochs RRT epochs, $precision (commit $(git rev-parse --short HEAD))"
 $B experiment table1 --data "$data" --out "$out" --seeds 1 --settings "$setting" \
     --methods global-pretrained,global-trained,rrt-frozen,rrt-fused --rrt-epochs "$epochs" \
