@@ -8,7 +8,8 @@
 #   scripts/scale_point.sh N SETTING RRT_EPOCHS PRECISION OUT KEEP [REUSE]
 #
 #   N           training instances (a size scripts/bench_data.sh takes; 200
-#               is the default benchmark, runs/co3d-retrieve)
+#               is the default benchmark, runs/co3d-retrieve; NvK, e.g.
+#               500v10, is N instances with K views per training sequence)
 #   SETTING     full | masked
 #   RRT_EPOCHS  the RRT's epochs (its learning rate decays over them)
 #   PRECISION   bf16 | fp32 (the RRT's training precision)

@@ -20,6 +20,16 @@
 //! frame number). A sequence is skipped when some target has no frame within
 //! [`AZIMUTH_TOLERANCE_DEG`] — its coverage of the circle is too small.
 //!
+//! # More training views
+//!
+//! With [`Co3dRetrieveOptions::train_views`] = `k` (a multiple of five), each
+//! *training* sequence also keeps, beside its five standard views, the
+//! frames nearest the other targets `j · 360 / k`° (`j` not a multiple of
+//! `k / 5`), each a frame not chosen yet ([`select_extra_views`]); they are
+//! marked [`ManifestRecord::extra_view`]. Test sequences keep their five, so
+//! the test split is unchanged, and so are the training split's instances
+//! and standard views: `k = 5` writes the same files as leaving it out.
+//!
 //! # Overlap Score
 //!
 //! For every kept instance whose sequence has a point cloud, the Overlap
@@ -65,6 +75,8 @@ pub const VIEW_SPACING_DEG: f64 = 72.0;
 /// sequence's coverage is too small and it is skipped (a quarter spacing,
 /// so that the chosen frames are always distinct).
 pub const AZIMUTH_TOLERANCE_DEG: f64 = 18.0;
+/// The most views [`Co3dRetrieveOptions::train_views`] may ask for.
+pub const MAX_TRAIN_VIEWS: usize = 60;
 
 /// The per-instance Overlap Scores (Appendix E) beside the manifests, for
 /// the instances whose sequence has a point cloud:
@@ -90,6 +102,10 @@ pub struct Co3dRetrieveOptions {
     /// order); the rest are left out (`unused` in the summary).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub train_per_category: Option<usize>,
+    /// Views per training sequence (module docs, "More training views"): a
+    /// multiple of five up to [`MAX_TRAIN_VIEWS`]; `None`: the five.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train_views: Option<usize>,
 }
 
 /// What [`build_co3d_retrieve`] wrote.
@@ -214,6 +230,40 @@ pub fn select_views(frames: &[(u32, f64)]) -> std::result::Result<Vec<SelectedFr
     Ok(out)
 }
 
+/// The extra training views of `train_views = k` (module docs): for each
+/// target `j · 360 / k`° that is not one of the five standard ones, in order,
+/// the nearest frame (ties: lower frame number) not among `standard` or the
+/// extras before it. Fewer than `k − 5` when the sequence runs out of frames.
+pub fn select_extra_views(
+    frames: &[(u32, f64)],
+    standard: &[SelectedFrame],
+    k: usize,
+) -> Vec<SelectedFrame> {
+    let step = (k / VIEWS_PER_INSTANCE).max(1);
+    let mut taken: BTreeSet<u32> = standard.iter().map(|s| s.frame_number).collect();
+    let mut out = Vec::new();
+    for j in (0..k).filter(|j| j % step != 0) {
+        let target = j as f64 * 360.0 / k as f64;
+        let best = frames
+            .iter()
+            .filter(|f| !taken.contains(&f.0))
+            .min_by(|a, b| {
+                circular_gap(a.1, target)
+                    .total_cmp(&circular_gap(b.1, target))
+                    .then(a.0.cmp(&b.0))
+            });
+        let Some(&(frame_number, azimuth_deg)) = best else {
+            break;
+        };
+        taken.insert(frame_number);
+        out.push(SelectedFrame {
+            frame_number,
+            azimuth_deg,
+        });
+    }
+    out
+}
+
 pub(crate) fn camera_of(root: &Path, category: &str, f: &FrameAnnotation) -> Result<Camera> {
     let [h, w] = f.image.size;
     f.viewpoint
@@ -241,6 +291,13 @@ pub fn build_co3d_retrieve(
     options: &Co3dRetrieveOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Co3dRetrieveSummary> {
+    if let Some(k) = options.train_views {
+        if k < VIEWS_PER_INSTANCE || k % VIEWS_PER_INSTANCE != 0 || k > MAX_TRAIN_VIEWS {
+            return Err(DataError::InvalidArgument(format!(
+                "train views {k}: give a multiple of {VIEWS_PER_INSTANCE} from {VIEWS_PER_INSTANCE} to {MAX_TRAIN_VIEWS} (the five standard views ≈72° apart are always kept)"
+            )));
+        }
+    }
     let mut categories = list_categories(root)?;
     if !options.categories.is_empty() {
         for c in &options.categories {
@@ -310,9 +367,14 @@ pub fn build_co3d_retrieve(
                 .and_then(|az| {
                     let pairs: Vec<(u32, f64)> =
                         seq.iter().map(|f| f.frame_number).zip(az).collect();
-                    select_views(&pairs)
+                    let standard = select_views(&pairs)?;
+                    let extra = match options.train_views {
+                        Some(k) if split == "train" => select_extra_views(&pairs, &standard, k),
+                        _ => Vec::new(),
+                    };
+                    Ok((standard, extra))
                 });
-            let selected = match selected {
+            let (selected, extra) = match selected {
                 Ok(s) => s,
                 Err(reason) => {
                     skipped.push((format!("{category}/{name}"), reason));
@@ -338,7 +400,8 @@ pub fn build_co3d_retrieve(
                     overlap.insert(instance.clone(), os);
                 }
             }
-            for s in selected {
+            let views = selected.iter().map(|s| (s, false));
+            for (s, extra_view) in views.chain(extra.iter().map(|s| (s, true))) {
                 let (k, f) = seq
                     .iter()
                     .enumerate()
@@ -351,6 +414,7 @@ pub fn build_co3d_retrieve(
                     split: split.into(),
                     mask: f.mask.as_ref().map(|m| m.path.clone()),
                     camera: Some(cams[k].clone()),
+                    extra_view,
                 });
             }
         }

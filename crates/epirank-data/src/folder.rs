@@ -56,6 +56,7 @@ pub fn scan_folder(root: &Path, split: &str) -> Result<Vec<ManifestRecord>> {
                     split: split.into(),
                     mask: None,
                     camera: None,
+                    extra_view: false,
                 });
             }
         }
@@ -118,6 +119,7 @@ pub fn read_csv(csv: &Path, split: &str) -> Result<Vec<ManifestRecord>> {
             split: sc.map_or(split, |c| f[c]).into(),
             mask: None,
             camera: None,
+            extra_view: false,
         });
     }
     Ok(out)

@@ -68,6 +68,12 @@ pub struct ManifestRecord {
         with = "camera_serde"
     )]
     pub camera: Option<Camera>,
+    /// A training view beyond an instance's five standard ones
+    /// (`epirank dataset co3d-retrieve --train-views`): more pairs to train
+    /// on. The validation split leaves such views out, so that its queries
+    /// look like the test split's (`epirank_train::split`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub extra_view: bool,
 }
 
 mod camera_serde {

@@ -865,6 +865,7 @@ mod tests {
                     split: "train".into(),
                     mask: None,
                     camera: Some(cams[i].clone()),
+                    extra_view: false,
                 })
                 .collect(),
             hash: "h".into(),

@@ -86,6 +86,7 @@ pub fn parse_sop_list(path: &Path, split: &str) -> Result<Vec<ManifestRecord>> {
             split: split.to_string(),
             mask: None,
             camera: None,
+            extra_view: false,
         });
     }
     Ok(out)

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use epirank_data::co3d_retrieve::{
-    build_co3d_retrieve, select_views, Co3dRetrieveOptions, VIEWS_PER_INSTANCE,
+    build_co3d_retrieve, select_extra_views, select_views, Co3dRetrieveOptions, VIEWS_PER_INSTANCE,
 };
 use epirank_data::manifest::Manifest;
 use epirank_data::synth::{generate, NoProgress, SynthParams};
@@ -146,6 +146,56 @@ fn fixed_test_split_and_capped_training_instances() {
     assert!(e.to_string().contains("mug/not_a_sequence"), "{e}");
 }
 
+/// `--train-views`: more views per training sequence, the test split and
+/// the standard training views untouched, the extras marked.
+#[test]
+fn more_training_views() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = tiny_synth(dir.path());
+    let base = dir.path().join("base");
+    build_co3d_retrieve(&root, &base, &Default::default(), &mut |_, _| {}).unwrap();
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    // Five is the default, file for file.
+    let five = dir.path().join("five");
+    let opts = |k| Co3dRetrieveOptions {
+        train_views: Some(k),
+        ..Default::default()
+    };
+    build_co3d_retrieve(&root, &five, &opts(5), &mut |_, _| {}).unwrap();
+    assert_eq!(read(&base, "train.jsonl"), read(&five, "train.jsonl"));
+    assert_eq!(read(&base, "test.jsonl"), read(&five, "test.jsonl"));
+    let ten = dir.path().join("ten");
+    let s = build_co3d_retrieve(&root, &ten, &opts(10), &mut |_, _| {}).unwrap();
+    assert_eq!(read(&base, "test.jsonl"), read(&ten, "test.jsonl"));
+    assert_eq!((s.train.instances, s.train.images), (6, 60));
+    let train = Manifest::read(&ten.join("train.jsonl"), None).unwrap();
+    let plain = Manifest::read(&base.join("train.jsonl"), None).unwrap();
+    let standard: Vec<_> = train
+        .records
+        .iter()
+        .filter(|r| !r.extra_view)
+        .cloned()
+        .collect();
+    assert_eq!(
+        standard, plain.records,
+        "the standard training views changed"
+    );
+    let mut paths: Vec<&str> = train.records.iter().map(|r| r.path.as_str()).collect();
+    paths.sort_unstable();
+    paths.dedup();
+    assert_eq!(paths.len(), 60, "a frame chosen twice");
+    assert!(train
+        .records
+        .iter()
+        .filter(|r| r.extra_view)
+        .all(|r| r.camera.is_some()));
+    // Not a multiple of five: refused, saying what to give.
+    let e =
+        build_co3d_retrieve(&root, &dir.path().join("x"), &opts(7), &mut |_, _| {}).unwrap_err();
+    assert!(e.to_string().contains("multiple of 5"), "{e}");
+    assert!(!dir.path().join("x").exists());
+}
+
 #[test]
 fn view_selection_and_coverage() {
     // 24 frames evenly over 360°: picks 1, 6 (75°), 11 (150°), 15 (210°), 20 (285°).
@@ -157,6 +207,15 @@ fn view_selection_and_coverage() {
     let half: Vec<(u32, f64)> = (0..12).map(|i| (i + 1, i as f64 * 15.0)).collect();
     let e = select_views(&half).unwrap_err();
     assert!(e.contains("coverage too small"), "{e}");
+    // Ten views: the frames nearest 36°, 108°, 180°, 252°, 324°.
+    let extra = select_extra_views(&frames, &sel, 10);
+    let nums: Vec<u32> = extra.iter().map(|s| s.frame_number).collect();
+    assert_eq!(nums, vec![3, 8, 13, 18, 23]);
+    // More views than frames: each frame once, then no more.
+    let few: Vec<(u32, f64)> = (0..8).map(|i| (i + 1, i as f64 * 45.0)).collect();
+    let sel = select_views(&few).unwrap();
+    let extra = select_extra_views(&few, &sel, 20);
+    assert_eq!(sel.len() + extra.len(), 8);
 }
 
 fn write(path: &Path, text: &str) {

@@ -50,6 +50,7 @@ fn synthetic_index(
             split: "index".into(),
             mask: None,
             camera: None,
+            extra_view: false,
         })
         .collect();
     let info = IndexInfo {

@@ -189,6 +189,7 @@ fn scan_images(root: &Path, skip: Option<&Path>) -> Result<(Vec<ManifestRecord>,
                     split: FOLDER_SPLIT.into(),
                     mask: None,
                     camera: None,
+                    extra_view: false,
                 });
             } else {
                 others += 1;

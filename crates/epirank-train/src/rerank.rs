@@ -1317,6 +1317,7 @@ mod tests {
                     split: "train".into(),
                     mask: None,
                     camera: None,
+                    extra_view: false,
                 })
                 .collect(),
             hash: "h:train".into(),

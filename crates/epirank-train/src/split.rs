@@ -7,7 +7,10 @@
 //! [`MIN_INSTANCES_FOR_VAL`]) to validation. When no category is that
 //! large (tiny datasets), the same rule applies to all instances at once.
 //! Every view of an instance goes to the same side, so no validation query
-//! has a training view of its instance.
+//! has a training view of its instance. A validation instance keeps only
+//! its standard views, not the extra ones `dataset co3d-retrieve
+//! --train-views` adds (`ManifestRecord::extra_view`), so that its queries
+//! and gallery look like the test split's; those extras are used nowhere.
 
 use std::collections::BTreeMap;
 
@@ -40,7 +43,7 @@ impl Default for ValSplit {
 }
 
 /// Record indices `(fit, val)` of a training manifest (both in manifest
-/// order).
+/// order; a validation instance's extra views in neither).
 pub fn carve(m: &Manifest, split: ValSplit) -> (Vec<usize>, Vec<usize>) {
     let mut by_cat: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
     for r in &m.records {
@@ -69,7 +72,13 @@ pub fn carve(m: &Manifest, split: ValSplit) -> (Vec<usize>, Vec<usize>) {
     if val.is_empty() {
         take(all, &mut val);
     }
-    (0..m.len()).partition(|&i| !val.contains(&m.records[i].instance))
+    let (fit, val): (Vec<usize>, Vec<usize>) =
+        (0..m.len()).partition(|&i| !val.contains(&m.records[i].instance));
+    let val = val
+        .into_iter()
+        .filter(|&i| !m.records[i].extra_view)
+        .collect();
+    (fit, val)
 }
 
 /// The manifest of records `ix` of `m` (same root; the hash names the parent
@@ -89,10 +98,15 @@ mod tests {
     use epirank_data::manifest::ManifestRecord;
 
     fn manifest(cats: usize, inst: usize, views: usize) -> Manifest {
+        manifest_with_extras(cats, inst, views, 0)
+    }
+
+    /// `views` standard views per instance, then `extras` extra ones.
+    fn manifest_with_extras(cats: usize, inst: usize, views: usize, extras: usize) -> Manifest {
         let mut records = Vec::new();
         for c in 0..cats {
             for i in 0..inst {
-                for v in 0..views {
+                for v in 0..views + extras {
                     records.push(ManifestRecord {
                         path: format!("c{c}/i{i}/{v}.jpg"),
                         instance: format!("c{c}-i{i}"),
@@ -100,6 +114,7 @@ mod tests {
                         split: "train".into(),
                         mask: None,
                         camera: None,
+                        extra_view: v >= views,
                     });
                 }
             }
@@ -137,6 +152,30 @@ mod tests {
             },
         );
         assert_ne!(other.1, val);
+    }
+
+    #[test]
+    fn validation_keeps_only_the_standard_views() {
+        let m = manifest_with_extras(4, 20, 5, 5);
+        let (fit, val) = carve(&m, ValSplit::default());
+        // The same instances as without extras.
+        let plain = carve(&manifest(4, 20, 5), ValSplit::default()).1;
+        let inst = |m: &Manifest, ix: &[usize]| -> std::collections::BTreeSet<String> {
+            ix.iter().map(|&i| m.records[i].instance.clone()).collect()
+        };
+        assert_eq!(inst(&m, &val), inst(&manifest(4, 20, 5), &plain));
+        assert!(val.iter().all(|&i| !m.records[i].extra_view));
+        assert_eq!(
+            val.len(),
+            8 * 5,
+            "five standard views per validation instance"
+        );
+        // Training instances keep all ten; the validation extras go nowhere.
+        assert_eq!(fit.len(), 72 * 10);
+        assert_eq!(
+            fit.iter().filter(|&&i| m.records[i].extra_view).count(),
+            72 * 5
+        );
     }
 
     #[test]

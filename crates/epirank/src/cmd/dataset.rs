@@ -40,6 +40,10 @@ enum DatasetCommand {
         /// At most this many training instances per category (nested as N grows).
         #[arg(long)]
         train_per_category: Option<usize>,
+        /// Views per training sequence: the five standard ones ≈72° apart plus the frames nearest
+        /// the other targets j·360/K° (K a multiple of 5; test sequences keep their five).
+        #[arg(long)]
+        train_views: Option<usize>,
     },
     /// Stanford Online Products: Ebay_train.txt / Ebay_test.txt → manifests.
     Sop {
@@ -157,6 +161,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
             categories,
             test_from,
             train_per_category,
+            train_views,
         } => {
             let test_instances = match &test_from {
                 Some(p) => Some(
@@ -180,6 +185,7 @@ pub fn run(args: DatasetArgs) -> Result<()> {
                 categories,
                 test_instances,
                 train_per_category,
+                train_views,
             };
             let summary = build_co3d_retrieve(&co3d_root, &out, &options, &mut |done, total| {
                 bar.set_length(total as u64);
