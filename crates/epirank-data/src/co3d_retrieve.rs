@@ -201,6 +201,19 @@ fn circular_gap(a: f64, b: f64) -> f64 {
     d.min(360.0 - d)
 }
 
+/// The frame of `frames` (`(frame_number, azimuth_deg)`) nearest `target`°
+/// on the circle, ties going to the lower frame number; `None` when empty.
+fn nearest_frame<'a>(
+    frames: impl Iterator<Item = &'a (u32, f64)>,
+    target: f64,
+) -> Option<&'a (u32, f64)> {
+    frames.min_by(|a, b| {
+        circular_gap(a.1, target)
+            .total_cmp(&circular_gap(b.1, target))
+            .then(a.0.cmp(&b.0))
+    })
+}
+
 /// Picks the frames nearest 0/72/144/216/288° (module docs). `frames` are
 /// `(frame_number, azimuth_deg)`; returns an error string when coverage is
 /// too small.
@@ -208,14 +221,7 @@ pub fn select_views(frames: &[(u32, f64)]) -> std::result::Result<Vec<SelectedFr
     let mut out = Vec::with_capacity(VIEWS_PER_INSTANCE);
     for k in 0..VIEWS_PER_INSTANCE {
         let target = k as f64 * VIEW_SPACING_DEG;
-        let best = frames
-            .iter()
-            .min_by(|a, b| {
-                circular_gap(a.1, target)
-                    .total_cmp(&circular_gap(b.1, target))
-                    .then(a.0.cmp(&b.0))
-            })
-            .ok_or("no frames")?;
+        let best = nearest_frame(frames.iter(), target).ok_or("no frames")?;
         let gap = circular_gap(best.1, target);
         if gap > AZIMUTH_TOLERANCE_DEG {
             return Err(format!(
@@ -244,14 +250,7 @@ pub fn select_extra_views(
     let mut out = Vec::new();
     for j in (0..k).filter(|j| j % step != 0) {
         let target = j as f64 * 360.0 / k as f64;
-        let best = frames
-            .iter()
-            .filter(|f| !taken.contains(&f.0))
-            .min_by(|a, b| {
-                circular_gap(a.1, target)
-                    .total_cmp(&circular_gap(b.1, target))
-                    .then(a.0.cmp(&b.0))
-            });
+        let best = nearest_frame(frames.iter().filter(|f| !taken.contains(&f.0)), target);
         let Some(&(frame_number, azimuth_deg)) = best else {
             break;
         };
