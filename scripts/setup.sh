@@ -27,8 +27,11 @@ CACHE="${EPIRANK_CACHE:-$HOME/.cache/epirank}"
 need() { command -v "$1" >/dev/null 2>&1; }
 
 # Free space (GB) on the file system that holds this checkout; the venv and
-# target/ live here.
+# target/ live here. The torch wheel with its CUDA libraries needs about 9 GB
+# while pip installs it; a first debug build of the workspace with its tests
+# (what .ci/run and scripts/test.sh do) writes about 8 GB into target/.
 VENV_NEED_GB=9
+BUILD_NEED_GB=8
 free_gb() { df -Pk . | awk 'NR == 2 { printf "%d", $4 / 1048576 }'; }
 need_space() {
   local want=$1 what=$2 have
@@ -102,10 +105,11 @@ if [ "${#APT_NEEDED[@]}" -gt 0 ]; then
   fi
 fi
 
-# A first debug build of the workspace with its tests (what .ci/run and
-# scripts/test.sh do) writes about 8 GB into target/.
-if [ ! -d target/debug ] && [ "$(free_gb)" -lt 8 ]; then
-  echo "setup: warning: only $(free_gb) GB free; the first test build writes about 8 GB into target/" >&2
+if [ ! -d target/debug ]; then
+  free=$(free_gb)
+  if [ "$free" -lt "$BUILD_NEED_GB" ]; then
+    echo "setup: warning: only $free GB free; the first test build writes about $BUILD_NEED_GB GB into target/" >&2
+  fi
 fi
 
 # Fetch crates once, so that the build and tests below need no network.
