@@ -250,6 +250,72 @@ fn train_resume_and_table1() {
         std::fs::read(t1.join("full/seed-0/global-trained/metrics.json")).unwrap(),
         seed0
     );
+
+    // --val-gallery val-only selects on another validation: refused where
+    // the rows were selected on the default gallery, recorded in a folder
+    // of its own (and absent from the default's configs, so folders made
+    // before the option still resume).
+    let args = |out: &Path| {
+        on(
+            &["experiment", "table1"],
+            out,
+            &[
+                "--seeds",
+                "1",
+                "--rrt-epochs",
+                "5",
+                "--settings",
+                "full",
+                "--methods",
+                "global-trained",
+                "--val-gallery",
+                "val-only",
+            ],
+        )
+    };
+    let why = fails_owned(&args(&t1));
+    assert!(
+        why.contains("another preset") && why.contains("val"),
+        "{why}"
+    );
+    let t2 = dir.path().join("t1-val-only");
+    ok_owned(&args(&t2));
+    assert_eq!(json(&t2.join("preset.json"))["val"]["gallery"], "val-only");
+    let run_val = |t: &Path| {
+        json(&t.join("full/seed-0/global-trained/run/config.json"))["data"]["val"].clone()
+    };
+    assert_eq!(run_val(&t2)["gallery"], "val-only");
+    assert!(run_val(&t1).get("gallery").is_none(), "{}", run_val(&t1));
+    assert!(json(&t1.join("preset.json"))["val"]
+        .get("gallery")
+        .is_none());
+    assert_eq!(run_val(&t1)["images"], run_val(&t2)["images"]);
+
+    // --val-unit family carves another validation: refused here too, and
+    // recorded in its own folder (the tiny generation has no near-duplicate
+    // pairs, so every family is one instance, but its synth.json is read).
+    let fam = |out: &Path| {
+        on(
+            &["experiment", "table1"],
+            out,
+            &[
+                "--seeds",
+                "1",
+                "--settings",
+                "full",
+                "--methods",
+                "global-pretrained",
+                "--val-unit",
+                "family",
+            ],
+        )
+    };
+    let why = fails_owned(&fam(&t1));
+    assert!(why.contains("another preset"), "{why}");
+    let t3 = dir.path().join("t1-family");
+    ok_owned(&fam(&t3));
+    assert_eq!(json(&t3.join("preset.json"))["val"]["unit"], "family");
+    assert!(json(&t1.join("preset.json"))["val"].get("unit").is_none());
 }
 
 #[test]

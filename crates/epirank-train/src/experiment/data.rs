@@ -5,14 +5,14 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use epirank_data::manifest::Manifest;
 use serde_json::{json, Value};
 use tch::Device;
 
 use crate::cache::FeatureCache;
 use crate::extract::{extract, ExtractConfig};
-use crate::split::{carve, sub_manifest, ValSplit};
+use crate::split::{carve, sub_manifest, Families, ValGallery, ValSplit, ValUnit};
 use epirank_model::model::DEFAULT_IMAGE_SIZE;
 
 /// A dataset folder (train.jsonl, test.jsonl) in one setting, with the
@@ -29,7 +29,8 @@ pub struct SettingData {
     /// The training records that train (validation instances removed).
     pub train_manifest: Manifest,
     /// The validation gallery's records: the validation images (instances
-    /// of the training split; the queries, first), then the training images
+    /// of the training split; the queries, first), then — with
+    /// [`ValGallery::WithFit`], the default — the training images
     /// (distractors of the same categories).
     pub val_manifest: Manifest,
     pub test_manifest: Manifest,
@@ -162,13 +163,25 @@ impl SettingData {
         let extract_s = t0.elapsed().as_secs_f64();
         let full = FeatureCache::load(&train_manifest, &stores[0], device)?;
         let test = FeatureCache::load(&test_manifest, &stores[1], device)?;
-        let (fit_ix, val_ix) = carve(&train_manifest, val_split);
-        let gallery: Vec<usize> = val_ix.iter().chain(&fit_ix).copied().collect();
-        let val_manifest = sub_manifest(&train_manifest, &gallery, "val");
+        let families = Families::for_unit(val_split.unit, &train_manifest.root)
+            .with_context(|| format!("carving validation from {}", trp.display()))?;
+        let (fit_ix, val_ix) = carve(&train_manifest, val_split, &families);
+        let gallery = val_split.gallery.records(&fit_ix, &val_ix);
+        // The parts' names go into the manifests' hashes, which key caches
+        // and run configs: another carve must not read as the same split.
+        let unit = match val_split.unit {
+            ValUnit::Instance => "",
+            ValUnit::Family => "-family",
+        };
+        let part = match val_split.gallery {
+            ValGallery::WithFit => "val",
+            ValGallery::ValOnly => "val-only",
+        };
+        let val_manifest = sub_manifest(&train_manifest, &gallery, &format!("{part}{unit}"));
         let train_manifest = if val_ix.is_empty() {
             train_manifest
         } else {
-            sub_manifest(&train_manifest, &fit_ix, "fit")
+            sub_manifest(&train_manifest, &fit_ix, &format!("fit{unit}"))
         };
         let train = full.subset(&fit_ix);
         let val = full.subset(&gallery);
@@ -230,6 +243,12 @@ impl SettingData {
         }
         if let Some(fp) = &self.backbone {
             v["backbone"] = json!(fp);
+        }
+        if !self.val_split.gallery.is_default() {
+            v["val"]["gallery"] = json!(self.val_split.gallery.name());
+        }
+        if !self.val_split.unit.is_default() {
+            v["val"]["unit"] = json!(self.val_split.unit.name());
         }
         v
     }

@@ -61,6 +61,11 @@ pub struct Table1Config {
     /// Override of the preset's λ sweep, taken as given (not rescaled to
     /// the token grid).
     pub lambdas: Option<Vec<f64>>,
+    /// Override of the preset's validation gallery.
+    pub val_gallery: Option<crate::split::ValGallery>,
+    /// Override of the preset's validation carve (instances or
+    /// near-duplicate families).
+    pub val_unit: Option<crate::split::ValUnit>,
 }
 
 /// Runs `methods` × `settings` × seeds into `out` (per setting, each row
@@ -91,6 +96,12 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     preset.override_rrt(a.rrt_epochs, a.precision);
     if let Some(b) = a.train_backbone {
         preset.train_backbone = b;
+    }
+    if let Some(g) = a.val_gallery {
+        preset.val.gallery = g;
+    }
+    if let Some(u) = a.val_unit {
+        preset.val.unit = u;
     }
     let grid = epirank_model::model::ModelConfig {
         image_size: a.image_size,
@@ -174,7 +185,7 @@ fn preset_record(preset: &Preset) -> Result<Value> {
 }
 
 /// Refuses an output folder whose rows were made with another preset (or
-/// other `--rrt-epochs`, `--precision`, `--train-backbone`): finished rows
+/// other `--rrt-epochs`, `--precision`, `--train-backbone`, `--val-gallery`, `--val-unit`): finished rows
 /// are read back, so they would mix into one table.
 fn check_preset(path: &Path, recorded: &Value) -> Result<()> {
     if !path.is_file() {

@@ -11,6 +11,7 @@ use epirank_model::precision::Precision;
 use epirank_train::curves::{scaling_png, scaling_point};
 use epirank_train::experiment::{table1, Method, PresetName, Setting, Table1Config};
 use epirank_train::output::{emit, write_atomic, write_json};
+use epirank_train::split::{ValGallery, ValUnit};
 
 use crate::device::DeviceOpts;
 
@@ -96,6 +97,18 @@ pub struct Table1Args {
     /// epipolar sums run over 16× the cells there).
     #[arg(long, value_delimiter = ',')]
     pub lambdas: Option<Vec<f64>>,
+    /// What validation ranks its queries against, to choose epochs, fusion weights and λ:
+    /// `with-fit` (the default; the validation images and every training image as
+    /// distractors) or `val-only` (the validation images alone, a gallery made like the test
+    /// split's). Use another --out for each.
+    #[arg(long, value_enum)]
+    pub val_gallery: Option<ValGallery>,
+    /// What the validation carve deals out whole: `instance` (the default) or `family`
+    /// (near-duplicate families, read from the `synth.json` of the generation the training
+    /// split was made from, so that validation holds near-duplicate pairs as the test split
+    /// does). Use another --out for each.
+    #[arg(long, value_enum)]
+    pub val_unit: Option<ValUnit>,
     #[command(flatten)]
     pub device: DeviceOpts,
 }
@@ -150,6 +163,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 image_size: a.image_size,
                 train_backbone: a.train_backbone,
                 lambdas: a.lambdas,
+                val_gallery: a.val_gallery,
+                val_unit: a.val_unit,
             })?;
             emit(&format!(
                 "\n{t}\nresults: {}/table1.md, {}/summary.json\n",
