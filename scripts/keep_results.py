@@ -6,7 +6,9 @@ validation numbers are made of into `DEST` (committed, e.g.
 `results/table1-500bb`):
 
 - `preset.json` and every `table1*.md` of the folder;
-- every finished row's `metrics.json` (`<setting>/seed-N/<method>/`);
+- every finished row's `metrics.json` and `ranks.json`
+  (`<setting>/seed-N/<method>/`; the ranks, about 50 KB per row, are what
+  `scripts/near_duplicates.py` splits by near-duplicate);
 - every run's `config.json`, `log.jsonl` and `state.json` (what
   `scripts/table1_val.py` reads; no weights).
 
@@ -26,6 +28,7 @@ import shutil
 import sys
 
 RUN_FILES = ("config.json", "log.jsonl", "state.json")
+ROW_FILES = ("metrics.json", "ranks.json")
 
 
 def groups(root):
@@ -44,10 +47,10 @@ def complete(group):
 
 def keeps(f, group):
     """Whether `save` keeps file `f` of `group`: a row's own `metrics.json`
-    (`group/<method>/metrics.json`), or a run's config, log or state
+    or `ranks.json` (`group/<method>/`), or a run's config, log or state
     (deeper down)."""
     row_level = f.parent.parent == group
-    return f.name == "metrics.json" if row_level else f.name in RUN_FILES
+    return f.name in ROW_FILES if row_level else f.name in RUN_FILES
 
 
 def copy(src, dst, overwrite):
