@@ -100,8 +100,9 @@ fn train_resume_and_table1() {
     assert_eq!(a["R@1"], b["R@1"]);
     assert!(a["epipolar_agreement"].as_f64().is_some());
 
-    // Augmented views and label smoothing: the views are cached beside the
-    // frozen features (once), the run records both in its config.
+    // Augmented views, label smoothing and a hard-negative pool: the views
+    // are cached beside the frozen features (once), the run records all
+    // three in its config; a pool of 0 is refused before anything is made.
     let r3 = dir.path().join("r3");
     ok_owned(&on(
         &rerank,
@@ -115,6 +116,8 @@ fn train_resume_and_table1() {
             "2",
             "--label-smoothing",
             "0.1",
+            "--hard-negatives",
+            "3",
             "--k",
             "5",
         ],
@@ -129,6 +132,17 @@ fn train_resume_and_table1() {
     let c = json(&r3.join("config.json"));
     assert_eq!(c["config"]["aug_views"], 2);
     assert_eq!(c["config"]["label_smoothing"], 0.1);
+    assert_eq!(c["config"]["hard_negative_k"], 3);
+    let why = fails_owned(&on(
+        &rerank,
+        &dir.path().join("r4"),
+        &["--global", s(&g1), "--hard-negatives", "0"],
+    ));
+    assert!(why.contains("--hard-negatives"), "{why}");
+    assert!(
+        !dir.path().join("r4").exists(),
+        "a refused run leaves no folder"
+    );
     assert!(json(&r3.join("metrics.json"))["R@1"].as_f64().is_some());
 
     // Table 1: every row, both settings, one seed; then a re-run reads the

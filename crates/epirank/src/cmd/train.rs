@@ -133,6 +133,11 @@ struct RerankArgs {
     /// Candidates reranked per test query.
     #[arg(long)]
     k: Option<usize>,
+    /// Hard negatives: each anchor's negative is drawn from the other instances' images among
+    /// its global top K on the training split (preset: 100; smaller K draws the nearest
+    /// lookalikes, such as a near-duplicate's views, more often).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    hard_negatives: Option<u64>,
     /// Label smoothing ε of the match BCE (official RRT: 0.1).
     #[arg(long)]
     label_smoothing: Option<f64>,
@@ -213,6 +218,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 cfg.set_epochs(e);
             }
             set(&mut cfg.label_smoothing, a.label_smoothing);
+            set(
+                &mut cfg.hard_negative_k,
+                a.hard_negatives.map(|k| k as usize),
+            );
             set(&mut cfg.aug_views, a.aug_views);
             cfg.precision = super::precision_for(a.precision, device);
             if let Some(p) = &a.pseudo_geometry {
