@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use epirank_model::model::RetrievalModel;
 use epirank_train::evaluate::{rescore, Score, FUSION_WEIGHTS};
-use epirank_train::experiment::{FrozenBackbone, Globals, PresetName, SettingData, KS};
+use epirank_train::experiment::{Globals, PresetName, SettingData, KS};
 use tch::Device;
 
 /// Steps below `FUSION_WEIGHTS`' smallest non-zero weight, added to it.
@@ -40,16 +40,7 @@ fn main() -> Result<()> {
     };
     let preset = PresetName::Cpu.preset();
     let gm = RetrievalModel::load(gpath, Device::Cpu)?;
-    let through = FrozenBackbone::of(&gm, gpath)?;
-    let sd = SettingData::load_through(
-        data,
-        cache,
-        masked,
-        preset.val,
-        gm.config.image_size,
-        Device::Cpu,
-        through.as_ref(),
-    )?;
+    let sd = SettingData::for_global(data, cache, masked, preset.val, &gm, gpath, Device::Cpu)?;
     let g = Globals::of(&gm, &sd);
     let m = RetrievalModel::load(rpath, Device::Cpu)?;
     let val = rescore(

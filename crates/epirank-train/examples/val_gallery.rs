@@ -33,7 +33,7 @@ use epirank_data::manifest::Manifest;
 use epirank_model::model::RetrievalModel;
 use epirank_retrieval::{Metrics, QueryRanks};
 use epirank_train::evaluate::{rescore, Rescored, Score};
-use epirank_train::experiment::{FrozenBackbone, Globals, PresetName, SettingData, KS};
+use epirank_train::experiment::{Globals, PresetName, SettingData, KS};
 use epirank_train::split::{carve, Families, ValSplit, ValUnit};
 use tch::Device;
 
@@ -46,27 +46,31 @@ fn split_queries(m: &Manifest, nq: usize, families: &Families) -> (Vec<usize>, V
     (0..nq).partition(|&q| related.contains(&m.records[q].instance))
 }
 
-/// R@1 (%) of each of `parts` of the queries of `r` ranked by `score`.
-fn part_r1(
+/// One breakdown row: the queries of `m` (its first `nq` records) split by
+/// near-duplicate, and the R@1 (%) of each part ranked globally, by the
+/// RRT and fused at `w` (the global ranking is the fused score at w 0: no
+/// candidate rescored).
+fn breakdown_row(
     r: &Rescored,
     labels: &[u32],
-    score: Option<Score>,
-    parts: &[&[usize]],
-) -> Result<Vec<f64>> {
-    let ranks: Vec<QueryRanks> = match score {
-        Some(s) => r.query_ranks(labels, s)?,
-        None => {
-            // The global ranking: no candidate rescored.
-            r.query_ranks(labels, Score::Fused { w: 0.0 })?
-        }
-    };
-    parts
-        .iter()
-        .map(|ix| {
+    m: &Manifest,
+    nq: usize,
+    families: &Families,
+    w: f64,
+) -> Result<([usize; 2], [[f64; 2]; 3])> {
+    let (with, without) = split_queries(m, nq, families);
+    let mut r1 = [[0.0; 2]; 3];
+    for (row, score) in
+        r1.iter_mut()
+            .zip([Score::Fused { w: 0.0 }, Score::Logit, Score::Fused { w }])
+    {
+        let ranks = r.query_ranks(labels, score)?;
+        for (v, ix) in row.iter_mut().zip([&with, &without]) {
             let sub: Vec<QueryRanks> = ix.iter().map(|&i| ranks[i].clone()).collect();
-            Ok(100.0 * Metrics::from_ranks(&sub, &KS)?.r_at_k[0].1)
-        })
-        .collect()
+            *v = 100.0 * Metrics::from_ranks(&sub, &KS)?.r_at_k[0].1;
+        }
+    }
+    Ok(([with.len(), without.len()], r1))
 }
 
 fn main() -> Result<()> {
@@ -96,15 +100,21 @@ fn main() -> Result<()> {
         _ if near_only => (data, rest),
         _ => bail!(USAGE),
     };
-    if near {
-        // Counted from the manifests alone, before anything is loaded.
+    // The training generation's families (the validation galleries are
+    // made of its records), read once.
+    let train_families = if near {
         let m = Manifest::read(&data.join("train.jsonl"), None)?;
-        let fam = Families::of_synth(&m.root)?;
+        Some((Families::of_synth(&m.root)?, m))
+    } else {
+        None
+    };
+    if let Some((fam, m)) = &train_families {
+        // Counted from the manifests alone, before anything is loaded.
         for unit in [ValUnit::Instance, ValUnit::Family] {
             let split = ValSplit { unit, ..preset.val };
             let none = Families::default();
-            let by = if unit == ValUnit::Family { &fam } else { &none };
-            let (fit, val) = carve(&m, split, by);
+            let by = if unit == ValUnit::Family { fam } else { &none };
+            let (fit, val) = carve(m, split, by);
             let inst = |ix: &[usize]| {
                 ix.iter()
                     .map(|&i| m.records[i].instance.as_str())
@@ -130,16 +140,7 @@ fn main() -> Result<()> {
         }
     }
     let gm = RetrievalModel::load(gpath, Device::Cpu)?;
-    let through = FrozenBackbone::of(&gm, gpath)?;
-    let sd = SettingData::load_through(
-        data,
-        cache,
-        masked,
-        preset.val,
-        gm.config.image_size,
-        Device::Cpu,
-        through.as_ref(),
-    )?;
+    let sd = SettingData::for_global(data, cache, masked, preset.val, &gm, gpath, Device::Cpu)?;
     if sd.val_queries == 0 {
         bail!(
             "{}: too few training instances to carve a validation split",
@@ -165,12 +166,9 @@ fn main() -> Result<()> {
         records: sd.val_manifest.records[..nq].to_vec(),
         ..sd.val_manifest.clone()
     };
-    let families = if near {
-        let train = Families::of_synth(&sd.val_manifest.root)?;
-        let test = Families::of_synth(&sd.test_manifest.root)?;
-        Some((train, test))
-    } else {
-        None
+    let families = match train_families {
+        Some((train, _)) => Some((train, Families::of_synth(&sd.test_manifest.root)?)),
+        None => None,
     };
     let mut breakdown = Vec::new();
     for rpath in rrts {
@@ -193,33 +191,18 @@ fn main() -> Result<()> {
                 } else {
                     &own_manifest
                 };
-                let (with, without) = split_queries(m, nq, nd);
-                let parts = [with.as_slice(), without.as_slice()];
-                breakdown.push((
-                    rpath.clone(),
-                    name,
-                    w,
-                    [with.len(), without.len()],
-                    [
-                        part_r1(&v, &cache.labels, None, &parts)?,
-                        part_r1(&v, &cache.labels, Some(Score::Logit), &parts)?,
-                        part_r1(&v, &cache.labels, Some(Score::Fused { w }), &parts)?,
-                    ],
-                ));
+                let (n, r1) = breakdown_row(&v, &cache.labels, m, nq, nd, w)?;
+                breakdown.push((rpath.clone(), name, w, n, r1));
                 if name == "val-only" {
-                    let (with, without) = split_queries(&sd.test_manifest, sd.test.len(), test_nd);
-                    let parts = [with.as_slice(), without.as_slice()];
-                    breakdown.push((
-                        rpath.clone(),
-                        "test",
+                    let (n, r1) = breakdown_row(
+                        &test,
+                        &sd.test.labels,
+                        &sd.test_manifest,
+                        sd.test.len(),
+                        test_nd,
                         w,
-                        [with.len(), without.len()],
-                        [
-                            part_r1(&test, &sd.test.labels, None, &parts)?,
-                            part_r1(&test, &sd.test.labels, Some(Score::Logit), &parts)?,
-                            part_r1(&test, &sd.test.labels, Some(Score::Fused { w }), &parts)?,
-                        ],
-                    ));
+                    )?;
+                    breakdown.push((rpath.clone(), "test", w, n, r1));
                 }
             }
             println!(

@@ -206,6 +206,32 @@ impl SettingData {
         })
     }
 
+    /// [`SettingData::load_through`] at the global model `gm`'s input size,
+    /// with the frozen maps through its backbone when it was finetuned
+    /// (lever d; `gm` loaded from `checkpoint`), the ImageNet Lite0's
+    /// otherwise: the data an RRT on that global model trains on.
+    pub fn for_global(
+        data: &Path,
+        cache_dir: &Path,
+        masked: bool,
+        val_split: ValSplit,
+        gm: &epirank_model::model::RetrievalModel,
+        checkpoint: &Path,
+        device: Device,
+    ) -> Result<Self> {
+        let through = FrozenBackbone::of(gm, checkpoint)?;
+        let size = gm.config.image_size;
+        Self::load_through(
+            data,
+            cache_dir,
+            masked,
+            val_split,
+            size,
+            device,
+            through.as_ref(),
+        )
+    }
+
     /// The same setting with its frozen maps through `backbone`.
     pub fn through(&self, backbone: &FrozenBackbone) -> Result<SettingData> {
         Self::load_through(

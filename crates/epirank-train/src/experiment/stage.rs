@@ -10,10 +10,7 @@ use epirank_model::model::RetrievalModel;
 use serde_json::{json, Value};
 use tch::Device;
 
-use super::{
-    global_backbone_model, global_model, rrt_model, FrozenBackbone, Globals, PresetName,
-    SettingData, KS,
-};
+use super::{global_backbone_model, global_model, rrt_model, Globals, PresetName, SettingData, KS};
 use crate::augment::backbone_fingerprint;
 use crate::cache::{backbone_cache, finetuned_test_cache, FeatureCache};
 use crate::evaluate::{attention_agreement, rescore, Score};
@@ -190,18 +187,16 @@ pub fn train_rerank(
     let preset = r.preset.preset();
     let gpath = model_of(global);
     let gm = RetrievalModel::load(&gpath, r.device)?;
-    let size = gm.config.image_size;
     // A global model whose backbone was finetuned (lever d) gives the RRT
     // its frozen maps through that backbone.
-    let through = FrozenBackbone::of(&gm, &gpath)?;
-    let sd = SettingData::load_through(
+    let sd = SettingData::for_global(
         &r.data,
         &r.cache_dir,
         r.masked,
         preset.val,
-        size,
+        &gm,
+        &gpath,
         r.device,
-        through.as_ref(),
     )?;
     let globals = Globals::of(&gm, &sd);
     let init = init.map(model_of).unwrap_or(gpath);
