@@ -131,9 +131,19 @@ fn nn_linear_in(x: &Tensor, l: &nn::Linear, kind: Kind) -> Tensor {
 }
 
 /// Softmax attention `softmax(q kᵀ / √d_h) v` through libtorch's fused
-/// kernel (no dropout, no mask, no `[B, H, L, L]` scores materialised).
-fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Tensor {
-    Tensor::scaled_dot_product_attention(q, k, v, None::<Tensor>, 0.0, false, None, false)
+/// kernel (no mask, no `[B, H, L, L]` scores materialised); `dropout` on
+/// the attention weights (training only).
+fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, dropout: f64) -> Tensor {
+    Tensor::scaled_dot_product_attention(q, k, v, None::<Tensor>, dropout, false, None, false)
+}
+
+/// Inverted dropout with probability `p` (the identity at 0).
+fn drop(x: Tensor, p: f64) -> Tensor {
+    if p > 0.0 {
+        x.dropout(p, true)
+    } else {
+        x
+    }
 }
 
 /// `nn.MultiheadAttention` with packed input projections.
@@ -167,7 +177,15 @@ impl SelfAttention {
     /// x: [B, L, d] → (out [B, L, d], raw logits [B, H, L, L] when
     /// `scores`; otherwise libtorch's fused attention, which never
     /// materialises them).
-    fn forward(&self, x: &Tensor, scores: bool, kind: Kind) -> (Tensor, Option<Tensor>) {
+    /// `dropout`: the probability of dropping an attention weight (training
+    /// only; 0 at inference).
+    fn forward(
+        &self,
+        x: &Tensor,
+        scores: bool,
+        kind: Kind,
+        dropout: f64,
+    ) -> (Tensor, Option<Tensor>) {
         let (b, l, d) = x.size3().expect("tokens are [B, L, d]");
         let dh = d / self.heads;
         let qkv = linear_in(x, &self.in_proj_weight, Some(&self.in_proj_bias), kind);
@@ -187,16 +205,16 @@ impl SelfAttention {
                 // The raw logits (what the Epipolar Loss reads) and their
                 // softmax in fp32 whatever the GEMMs' kind.
                 let raw = logits.to_kind(Kind::Float);
-                let p = raw.softmax(-1, Kind::Float).to_kind(kind);
+                let p = drop(raw.softmax(-1, Kind::Float), dropout).to_kind(kind);
                 (p.matmul(&v), Some(raw))
             } else {
                 // Nobody reads these logits: libtorch's softmax takes the
                 // bf16 product and accumulates in fp32 itself, without the
                 // fp32 copies in and out.
-                (logits.softmax(-1, kind).matmul(&v), None)
+                (drop(logits.softmax(-1, kind), dropout).matmul(&v), None)
             }
         } else {
-            (fused_attention(&q, &k, &v), None)
+            (fused_attention(&q, &k, &v, dropout), None)
         };
         let out = out.permute([0, 2, 1, 3]).contiguous().view([b, l, d]);
         (
@@ -206,7 +224,8 @@ impl SelfAttention {
     }
 }
 
-/// DETR's post-norm `TransformerEncoderLayer` (ReLU, dropout 0).
+/// DETR's post-norm `TransformerEncoderLayer` (ReLU; dropout 0 unless
+/// trained with [`Rrt::forward_train`]'s).
 #[derive(Debug)]
 struct EncoderLayer {
     self_attn: SelfAttention,
@@ -235,12 +254,20 @@ impl EncoderLayer {
     /// `scores`).
     /// `kind`: the GEMMs' kind; the residual stream and the layer norms
     /// stay fp32.
-    fn forward(&self, x: &Tensor, scores: bool, kind: Kind) -> (Tensor, Option<Tensor>) {
-        let (a, scores) = self.self_attn.forward(x, scores, kind);
-        let x = self.norm1.forward(&(x + a));
-        let h = nn_linear_in(&x, &self.linear1, kind).relu();
+    /// `dropout`: DETR's four places (attention weights, attention output,
+    /// the feed-forward's hidden layer and its output); 0 at inference.
+    fn forward(
+        &self,
+        x: &Tensor,
+        scores: bool,
+        kind: Kind,
+        dropout: f64,
+    ) -> (Tensor, Option<Tensor>) {
+        let (a, scores) = self.self_attn.forward(x, scores, kind, dropout);
+        let x = self.norm1.forward(&(x + drop(a, dropout)));
+        let h = drop(nn_linear_in(&x, &self.linear1, kind).relu(), dropout);
         let f = nn_linear_in(&h, &self.linear2, kind).to_kind(Kind::Float);
-        (self.norm2.forward(&(x + f)), scores)
+        (self.norm2.forward(&(x + drop(f, dropout))), scores)
     }
 }
 
@@ -342,6 +369,20 @@ impl Rrt {
         epe: Option<(&Tensor, &Tensor)>,
         attention: Option<HeadReduction>,
     ) -> RrtOutput {
+        self.forward_train(src_local, tgt_local, epe, attention, 0.0)
+    }
+
+    /// [`Rrt::forward`] with dropout of probability `dropout` in every
+    /// encoder layer (a training step's regulariser; the returned raw
+    /// logits are those before the attention dropout).
+    pub fn forward_train(
+        &self,
+        src_local: &Tensor,
+        tgt_local: &Tensor,
+        epe: Option<(&Tensor, &Tensor)>,
+        attention: Option<HeadReduction>,
+        dropout: f64,
+    ) -> RrtOutput {
         let (b, d, h, w) = src_local.size4().expect("src_local is [B, d, s, s]");
         let n = h * w;
         let device = src_local.device();
@@ -363,7 +404,7 @@ impl Rrt {
         for (i, layer) in self.layers.iter().enumerate() {
             // Only the last layer's raw logits are ever returned.
             let want = attention.is_some() && i + 1 == self.layers.len();
-            let (y, scores) = layer.forward(&x, want, self.precision.kind());
+            let (y, scores) = layer.forward(&x, want, self.precision.kind(), dropout);
             if want {
                 last_scores = scores;
             }
@@ -576,7 +617,7 @@ impl RrtScorer {
                 .linear(&ly.in_w, Some(&ly.in_b))
                 .view([b, l, 3, heads, dh])
                 .permute([2, 0, 3, 1, 4]); // [3, B, H, L, dh]
-            let a = fused_attention(&qkv.get(0), &qkv.get(1), &qkv.get(2)) // [B, H, L, dh]
+            let a = fused_attention(&qkv.get(0), &qkv.get(1), &qkv.get(2), 0.0) // [B, H, L, dh]
                 .transpose(1, 2)
                 .reshape([b, l, d])
                 .linear(&ly.out_w, Some(&ly.out_b));

@@ -150,3 +150,31 @@ fn loading_is_strict() {
         "{e}"
     );
 }
+
+/// Dropout is a training regulariser only: `forward_train` at 0 is
+/// `forward` exactly, and at p > 0 it perturbs the logits (in both GEMM
+/// paths: the fused kernel without attention maps, the explicit product
+/// with them) and is random from call to call.
+#[test]
+fn dropout_is_off_at_zero_and_random_above_it() {
+    let (path, t) = fixture();
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let rrt = Rrt::new(vs.root() / "matcher", fixture_config());
+    load_tensors_strict(&mut vs, &weights(&t), &path, &LoadOptions::default()).unwrap();
+    let (x1, x2) = (&t["input.src_local"], &t["input.tgt_local"]);
+    for attention in [None, Some(HeadReduction::Mean)] {
+        let run = |p: f64| tch::no_grad(|| rrt.forward_train(x1, x2, None, attention, p).logits);
+        let plain = tch::no_grad(|| rrt.forward(x1, x2, None, attention).logits);
+        assert_eq!(max_diff(&run(0.0), &plain), 0.0, "{attention:?}");
+        tch::manual_seed(1);
+        let (a, b) = (run(0.3), run(0.3));
+        assert!(
+            max_diff(&a, &plain) > 1e-3,
+            "{attention:?}: dropout changed nothing"
+        );
+        assert!(
+            max_diff(&a, &b) > 1e-3,
+            "{attention:?}: two dropout draws agree"
+        );
+    }
+}

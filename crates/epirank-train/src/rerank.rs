@@ -114,6 +114,16 @@ pub struct RerankConfig {
     /// off, so runs made before it resume unchanged.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub residual: bool,
+    /// Dropout probability in every RRT encoder layer during training
+    /// ([`epirank_model::rrt::Rrt::forward_train`]; DETR's default is 0.1,
+    /// the official RRT's 0). Absent from the run config when 0, so runs
+    /// made before it resume unchanged.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub dropout: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl RerankConfig {
@@ -167,6 +177,9 @@ pub fn check_config(cfg: &RerankConfig, cache: &FeatureCache) -> Result<()> {
             "label smoothing must be in [0, 1), got {}",
             cfg.label_smoothing
         );
+    }
+    if !(0.0..1.0).contains(&cfg.dropout) {
+        bail!("dropout must be in [0, 1), got {}", cfg.dropout);
     }
     if cfg.residual && cfg.stage != Stage::Frozen {
         bail!("the residual RRT's global term is the frozen global model's similarity: train it in the frozen stage");
@@ -1056,11 +1069,12 @@ impl Task for RerankTask<'_> {
             None
         };
         let epi_on = self.cfg.epi != EpiLoss::None && epoch >= self.cfg.epi_from_epoch;
-        let out = model.matcher.forward(
+        let out = model.matcher.forward_train(
             &pairs.src,
             &pairs.tgt,
             epe.as_ref().map(|(x, y)| (x, y)),
             epi_on.then_some(HeadReduction::Mean),
+            self.cfg.dropout,
         );
         let labels: Vec<f32> = pairs
             .matching
@@ -1247,6 +1261,7 @@ mod tests {
             pseudo_geometry: None,
             precision: Precision::Fp32,
             residual: false,
+            dropout: 0.0,
         }
     }
 

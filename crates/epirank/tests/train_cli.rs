@@ -69,7 +69,8 @@ fn train_resume_and_table1() {
         "{err}"
     );
 
-    // RRT with the Epipolar Loss, interrupted and resumed, equals straight.
+    // RRT with the Epipolar Loss and dropout (libtorch's random masks),
+    // interrupted and resumed, equals straight.
     let (r1, r2) = (dir.path().join("r1"), dir.path().join("r2"));
     let rr = [
         "--global",
@@ -80,6 +81,8 @@ fn train_resume_and_table1() {
         "3",
         "--k",
         "5",
+        "--dropout",
+        "0.1",
     ];
     ok_owned(&on(&rerank, &r1, &rr));
     ok_owned(&on(
@@ -102,7 +105,8 @@ fn train_resume_and_table1() {
 
     // Augmented views, label smoothing and a hard-negative pool: the views
     // are cached beside the frozen features (once), the run records all
-    // three in its config; a pool of 0 is refused before anything is made.
+    // three in its config; a pool of 0 and a dropout of 1 are refused
+    // before anything is made.
     let r3 = dir.path().join("r3");
     ok_owned(&on(
         &rerank,
@@ -133,6 +137,9 @@ fn train_resume_and_table1() {
     assert_eq!(c["config"]["aug_views"], 2);
     assert_eq!(c["config"]["label_smoothing"], 0.1);
     assert_eq!(c["config"]["hard_negative_k"], 3);
+    assert_eq!(json(&r1.join("config.json"))["config"]["dropout"], 0.1);
+    // Dropout 0 (the preset's) is left out of the config, so older runs resume.
+    assert!(c["config"].get("dropout").is_none());
     let why = fails_owned(&on(
         &rerank,
         &dir.path().join("r4"),
@@ -144,6 +151,16 @@ fn train_resume_and_table1() {
         "a refused run leaves no folder"
     );
     assert!(json(&r3.join("metrics.json"))["R@1"].as_f64().is_some());
+    let why = fails_owned(&on(
+        &rerank,
+        &dir.path().join("r5"),
+        &["--global", s(&g1), "--dropout", "1"],
+    ));
+    assert!(why.contains("dropout must be in [0, 1)"), "{why}");
+    assert!(
+        !dir.path().join("r5").exists(),
+        "a refused run leaves no folder"
+    );
 
     // Table 1: every row, both settings, one seed; then a re-run reads the
     // rows back.

@@ -107,6 +107,7 @@ fn rrt_base(epochs: usize, batch: usize, optim: OptimSpec) -> RerankConfig {
         pseudo_geometry: None,
         precision: Precision::Fp32,
         residual: false,
+        dropout: 0.0,
     }
 }
 

@@ -141,6 +141,10 @@ struct RerankArgs {
     /// Label smoothing ε of the match BCE (official RRT: 0.1).
     #[arg(long)]
     label_smoothing: Option<f64>,
+    /// Dropout probability in every RRT encoder layer while training, in [0, 1) (preset: 0, as
+    /// in the official RRT; DETR's encoder uses 0.1). Off at validation and test time.
+    #[arg(long)]
+    dropout: Option<f64>,
     /// Augmented (random-resized-crop + flip) views per training image, cached beside the
     /// frozen features and drawn among with the test-time view each step (frozen stage).
     #[arg(long)]
@@ -218,6 +222,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 cfg.set_epochs(e);
             }
             set(&mut cfg.label_smoothing, a.label_smoothing);
+            set(&mut cfg.dropout, a.dropout);
             set(
                 &mut cfg.hard_negative_k,
                 a.hard_negatives.map(|k| k as usize),
