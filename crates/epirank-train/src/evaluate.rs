@@ -189,10 +189,52 @@ pub fn rescore<'g>(
     epe: impl Into<Epe<'g>>,
     seed: u64,
 ) -> Result<Rescored> {
-    let epe = epe.into();
     // The inference path `search --rerank` takes, in fp32 so that every
     // evaluated number stays comparable across machines.
-    let scorer = model.matcher.scorer(cache.s as i64, Precision::Fp32);
+    rescore_as(
+        model,
+        cache,
+        global,
+        k,
+        queries,
+        epe,
+        seed,
+        Precision::Fp32,
+        Order::QueryFirst,
+    )
+}
+
+/// Which image of a pair goes first into the RRT (`[CLS] first [SEP]
+/// second`). The transformer is not symmetric in its two inputs, so the
+/// two orders give two different logits for the same pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Order {
+    /// `[CLS] query [SEP] candidate`: the training and search order.
+    QueryFirst,
+    /// `[CLS] candidate [SEP] query`.
+    CandidateFirst,
+}
+
+/// [`rescore`] at a given precision and pair order (diagnostics: bf16 for
+/// speed, the swapped order for a symmetrised score). The EPE needs the
+/// query first.
+#[allow(clippy::too_many_arguments)]
+pub fn rescore_as<'g>(
+    model: &RetrievalModel,
+    cache: &FeatureCache,
+    global: &Tensor,
+    k: usize,
+    queries: Option<usize>,
+    epe: impl Into<Epe<'g>>,
+    seed: u64,
+    precision: Precision,
+    order: Order,
+) -> Result<Rescored> {
+    let epe = epe.into();
+    if order == Order::CandidateFirst && !matches!(epe, Epe::Off) {
+        anyhow::bail!("the EPE rescoring puts the query first; it has no swapped order");
+    }
+    let scorer = model.matcher.scorer(cache.s as i64, precision);
     let device = cache.maps.device();
     let n = cache.len();
     let nq = queries.unwrap_or(n).min(n);
@@ -243,7 +285,10 @@ pub fn rescore<'g>(
                 Some(epe_batch_of(&c1, &c2, &fs, cache.s, &mut rng, device)?)
             }
         };
-        let logits = scorer.score(&src, &cand, epe.as_ref().map(|(x, y)| (x, y)));
+        let logits = match order {
+            Order::QueryFirst => scorer.score(&src, &cand, epe.as_ref().map(|(x, y)| (x, y))),
+            Order::CandidateFirst => scorer.score(&cand, &src, None),
+        };
         let l = Vec::<f32>::try_from(&logits.to_device(Device::Cpu))?;
         out.top.push(
             top.iter()
