@@ -138,7 +138,7 @@ fn fused_attention(q: &Tensor, k: &Tensor, v: &Tensor, dropout: f64) -> Tensor {
 }
 
 /// Inverted dropout with probability `p` (the identity at 0).
-fn drop(x: Tensor, p: f64) -> Tensor {
+fn train_dropout(x: Tensor, p: f64) -> Tensor {
     if p > 0.0 {
         x.dropout(p, true)
     } else {
@@ -205,13 +205,16 @@ impl SelfAttention {
                 // The raw logits (what the Epipolar Loss reads) and their
                 // softmax in fp32 whatever the GEMMs' kind.
                 let raw = logits.to_kind(Kind::Float);
-                let p = drop(raw.softmax(-1, Kind::Float), dropout).to_kind(kind);
+                let p = train_dropout(raw.softmax(-1, Kind::Float), dropout).to_kind(kind);
                 (p.matmul(&v), Some(raw))
             } else {
                 // Nobody reads these logits: libtorch's softmax takes the
                 // bf16 product and accumulates in fp32 itself, without the
                 // fp32 copies in and out.
-                (drop(logits.softmax(-1, kind), dropout).matmul(&v), None)
+                (
+                    train_dropout(logits.softmax(-1, kind), dropout).matmul(&v),
+                    None,
+                )
             }
         } else {
             (fused_attention(&q, &k, &v, dropout), None)
@@ -264,10 +267,10 @@ impl EncoderLayer {
         dropout: f64,
     ) -> (Tensor, Option<Tensor>) {
         let (a, scores) = self.self_attn.forward(x, scores, kind, dropout);
-        let x = self.norm1.forward(&(x + drop(a, dropout)));
-        let h = drop(nn_linear_in(&x, &self.linear1, kind).relu(), dropout);
+        let x = self.norm1.forward(&(x + train_dropout(a, dropout)));
+        let h = train_dropout(nn_linear_in(&x, &self.linear1, kind).relu(), dropout);
         let f = nn_linear_in(&h, &self.linear2, kind).to_kind(Kind::Float);
-        (self.norm2.forward(&(x + drop(f, dropout))), scores)
+        (self.norm2.forward(&(x + train_dropout(f, dropout))), scores)
     }
 }
 

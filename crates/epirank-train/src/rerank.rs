@@ -169,17 +169,16 @@ pub struct ImageSource<'a> {
 }
 
 /// Refuses a configuration this training split cannot run (label
-/// smoothing out of range; the Epipolar Loss or EPE without the geometry
-/// they need), before anything is written.
+/// smoothing or dropout out of range; the Epipolar Loss or EPE without the
+/// geometry they need), before anything is written.
 pub fn check_config(cfg: &RerankConfig, cache: &FeatureCache) -> Result<()> {
-    if !(0.0..1.0).contains(&cfg.label_smoothing) {
-        bail!(
-            "label smoothing must be in [0, 1), got {}",
-            cfg.label_smoothing
-        );
-    }
-    if !(0.0..1.0).contains(&cfg.dropout) {
-        bail!("dropout must be in [0, 1), got {}", cfg.dropout);
+    for (name, v) in [
+        ("label smoothing", cfg.label_smoothing),
+        ("dropout", cfg.dropout),
+    ] {
+        if !(0.0..1.0).contains(&v) {
+            bail!("{name} must be in [0, 1), got {v}");
+        }
     }
     if cfg.residual && cfg.stage != Stage::Frozen {
         bail!("the residual RRT's global term is the frozen global model's similarity: train it in the frozen stage");
