@@ -58,6 +58,9 @@ pub struct Table1Config {
     pub image_size: u32,
     /// Override of the preset's `train_backbone`.
     pub train_backbone: Option<bool>,
+    /// Override of the backbone stage's instances per batch (its memory
+    /// grows with the batch and with the square of the input size).
+    pub backbone_batch: Option<usize>,
     /// Override of the preset's λ sweep, taken as given (not rescaled to
     /// the token grid).
     pub lambdas: Option<Vec<f64>>,
@@ -96,6 +99,17 @@ pub fn table1(a: &Table1Config) -> Result<String> {
     preset.override_rrt(a.rrt_epochs, a.precision);
     if let Some(b) = a.train_backbone {
         preset.train_backbone = b;
+    }
+    if let Some(p) = a.backbone_batch {
+        if p < 2 {
+            bail!(
+                "--backbone-batch {p}: the contrastive loss needs at least 2 instances per batch"
+            );
+        }
+        if !preset.train_backbone {
+            bail!("--backbone-batch sets the backbone stage, which this preset runs without (add --train-backbone true)");
+        }
+        preset.global_backbone.instances_per_batch = p;
     }
     if let Some(g) = a.val_gallery {
         preset.val.gallery = g;
@@ -185,7 +199,7 @@ fn preset_record(preset: &Preset) -> Result<Value> {
 }
 
 /// Refuses an output folder whose rows were made with another preset (or
-/// other `--rrt-epochs`, `--precision`, `--train-backbone`, `--val-gallery`, `--val-unit`): finished rows
+/// other `--rrt-epochs`, `--precision`, `--train-backbone`, `--backbone-batch`, `--val-gallery`, `--val-unit`): finished rows
 /// are read back, so they would mix into one table.
 fn check_preset(path: &Path, recorded: &Value) -> Result<()> {
     if !path.is_file() {
@@ -343,6 +357,50 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("rrt"), "{err}");
+    }
+
+    /// `--backbone-batch` is refused below two instances and on a preset
+    /// run without the backbone stage, before any folder is made; where
+    /// it applies it is part of the recorded preset, so a folder made with
+    /// the preset's batch refuses it.
+    #[test]
+    fn the_backbone_batch_is_checked_and_recorded() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = |batch: Option<usize>, train_backbone: Option<bool>| Table1Config {
+            data: dir.path().join("no-such-data"),
+            out: dir.path().join("out"),
+            seeds: 1,
+            first_seed: 0,
+            preset: PresetName::Cpu,
+            settings: vec![Setting::Full],
+            methods: vec![],
+            cache_dir: dir.path().join("cache"),
+            device: Device::Cpu,
+            rrt_epochs: None,
+            precision: None,
+            image_size: 224,
+            train_backbone,
+            backbone_batch: batch,
+            lambdas: None,
+            val_gallery: None,
+            val_unit: None,
+        };
+        let err = table1(&cfg(Some(1), None)).unwrap_err().to_string();
+        assert!(err.contains("at least 2"), "{err}");
+        let err = table1(&cfg(Some(16), Some(false))).unwrap_err().to_string();
+        assert!(err.contains("--train-backbone true"), "{err}");
+        assert!(!dir.path().join("out").exists());
+
+        let path = dir.path().join("preset.json");
+        let p = PresetName::Cpu.preset();
+        assert!(p.train_backbone && p.global_backbone.instances_per_batch != 16);
+        write_json(&path, &preset_record(&p).unwrap()).unwrap();
+        let mut q = p.clone();
+        q.global_backbone.instances_per_batch = 16;
+        let err = check_preset(&path, &preset_record(&q).unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("global_backbone"), "{err}");
     }
 
     #[test]

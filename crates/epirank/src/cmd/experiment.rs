@@ -92,6 +92,11 @@ pub struct Table1Args {
     /// every RRT row on that backbone's frozen maps. Default: the preset's `train_backbone`.
     #[arg(long)]
     pub train_backbone: Option<bool>,
+    /// Instances per batch (two views each) of the backbone stage. Default: the preset's
+    /// (`cpu`: 32). Its memory grows with the batch and with the square of --image-size: at
+    /// 448 px the preset's 32 ran out of 24 GiB.
+    #[arg(long)]
+    pub backbone_batch: Option<usize>,
     /// The values of λ the epipolar rows sweep (each keeps the best on validation), taken as
     /// given. Default: the preset's, given for 7×7 tokens and scaled by 1/16 at 448 px (the
     /// epipolar sums run over 16× the cells there).
@@ -162,6 +167,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 precision: Some(super::precision_for(a.precision, device)),
                 image_size: a.image_size,
                 train_backbone: a.train_backbone,
+                backbone_batch: a.backbone_batch,
                 lambdas: a.lambdas,
                 val_gallery: a.val_gallery,
                 val_unit: a.val_unit,
